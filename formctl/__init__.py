@@ -1,0 +1,25 @@
+"""formctl: rigid multi-formation control of wheeled mobile robots.
+
+Classical guidance plus an optimisation-based safety filter first; learned residual
+policies plug in as correctors. See DESIGN notes in ``docs/`` and the README.
+"""
+
+from formctl.errors import CheckpointError, ConfigError, FormctlError, SolverError, StateError
+from formctl.scenario import ScenarioConfig, World, build_world, load_scenario, paper_scenario, random_scenario
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CheckpointError",
+    "ConfigError",
+    "FormctlError",
+    "ScenarioConfig",
+    "SolverError",
+    "StateError",
+    "World",
+    "build_world",
+    "load_scenario",
+    "paper_scenario",
+    "random_scenario",
+    "__version__",
+]

@@ -1,0 +1,120 @@
+"""Discrete-time unicycle dynamics, Eq. (1)-(2) of the paper.
+
+Poses are ``(..., N, 3)`` arrays ``[x, y, theta]`` (metres, radians); controls are
+``(..., N, 2)`` arrays ``[v, omega]`` (m/s, rad/s). Every function is pure and vectorised
+over any number of leading batch axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from formctl.errors import StateError
+
+__all__ = [
+    "X",
+    "Y",
+    "THETA",
+    "V",
+    "OMEGA",
+    "wrap_angle",
+    "clip_controls",
+    "unicycle_step",
+    "GaussianDisturbance",
+    "check_finite",
+]
+
+# Named indices of the last axis (instead of magic slices).
+X, Y, THETA = 0, 1, 2
+V, OMEGA = 0, 1
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Wrap angles to (-pi, pi].
+
+    Parameters
+    ----------
+    angle : ndarray
+        Angles in radians, any shape.
+
+    Returns
+    -------
+    ndarray
+        Same shape, each value in (-pi, pi].
+    """
+    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
+
+
+def clip_controls(controls: np.ndarray, v_max: float, omega_max: float) -> np.ndarray:
+    """Clip ``(..., N, 2)`` controls to ``|v| <= v_max`` (m/s), ``|omega| <= omega_max`` (rad/s)."""
+    bounds = np.array([v_max, omega_max])
+    return np.clip(controls, -bounds, bounds)
+
+
+def unicycle_step(poses: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
+    """One forward-Euler unicycle step, Eq. (1).
+
+    Parameters
+    ----------
+    poses : ndarray, shape (..., N, 3)
+        ``[x, y, theta]`` in metres and radians.
+    controls : ndarray, shape (..., N, 2)
+        ``[v, omega]`` in m/s and rad/s (applied as given: clip first).
+    dt : float
+        Step length in seconds.
+
+    Returns
+    -------
+    ndarray, shape (..., N, 3)
+        The next poses, heading wrapped to (-pi, pi].
+    """
+    theta = poses[..., THETA]
+    v = controls[..., V]
+    out = np.empty(np.broadcast_shapes(poses.shape, controls.shape[:-1] + (3,)))
+    out[..., X] = poses[..., X] + v * np.cos(theta) * dt
+    out[..., Y] = poses[..., Y] + v * np.sin(theta) * dt
+    out[..., THETA] = wrap_angle(theta + controls[..., OMEGA] * dt)
+    return out
+
+
+@dataclass(frozen=True)
+class GaussianDisturbance:
+    """Additive zero-mean Gaussian process noise of Eq. (2).
+
+    Parameters
+    ----------
+    sigma_p : float
+        Standard deviation of the x and y disturbance per step, metres.
+    sigma_theta : float
+        Standard deviation of the heading disturbance per step, radians.
+    """
+
+    sigma_p: float = 0.005
+    sigma_theta: float = 0.003
+
+    def sample(self, rng: np.random.Generator | list[np.random.Generator], shape: tuple[int, ...]) -> np.ndarray:
+        """Draw a ``(B, N, 3)`` disturbance.
+
+        ``rng`` is one generator for the whole batch, or one generator per environment
+        (then each environment's noise stream is independent of the batch it runs in).
+        """
+        if isinstance(rng, np.random.Generator):
+            z = rng.standard_normal(shape)
+        else:
+            if len(rng) != shape[0]:
+                raise StateError(f"need one generator per environment: got {len(rng)} for batch {shape[0]}")
+            z = np.stack([g.standard_normal(shape[1:]) for g in rng])
+        return z * np.array([self.sigma_p, self.sigma_p, self.sigma_theta])
+
+
+def check_finite(array: np.ndarray, what: str) -> None:
+    """Raise `StateError` naming the first robot whose entry of ``array`` is not finite.
+
+    ``array`` has shape ``(B, N, k)``; ``what`` names it in the message ("poses", ...).
+    """
+    bad = ~np.isfinite(array)
+    if bad.any():
+        b, n = np.argwhere(bad.reshape(array.shape[0], array.shape[1], -1).any(-1))[0]
+        raise StateError(f"{what} of robot {n} in environment {b} is not finite: {array[b, n].tolist()}")

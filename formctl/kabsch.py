@@ -1,0 +1,123 @@
+"""Closed-form 2D Kabsch alignment, formation error (Eq. 4) and the rigid projection.
+
+In 2D the optimal rotation aligning centred template offsets ``r_i`` to centred positions
+``q_i`` is the angle ``atan2(sum r_i x q_i, sum r_i . q_i)``; no SVD is needed. All
+functions are vectorised over a leading batch axis and over formations (a robot-to-formation
+``group`` index), with no Python loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from formctl.formations import FormationSet
+
+__all__ = ["KabschFit", "centroids", "kabsch_align", "formation_error", "kabsch_project", "KabschProjection"]
+
+
+def centroids(positions: np.ndarray, formations: FormationSet) -> np.ndarray:
+    """Per-formation centroids.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (B, N, 2) or (B, N, 3)
+        Robot positions (only x, y are used), metres.
+    formations : FormationSet
+
+    Returns
+    -------
+    ndarray, shape (B, M, 2)
+    """
+    return np.einsum("bnk,nm->bmk", positions[..., :2], formations.onehot) / formations.counts[:, None]
+
+
+@dataclass(frozen=True)
+class KabschFit:
+    """Optimal rigid alignment of every formation's template to the robots.
+
+    Attributes
+    ----------
+    angle : ndarray, shape (B, M)
+        Rotation of each template, radians.
+    centroid : ndarray, shape (B, M, 2)
+        Translation (the robots' centroid), metres.
+    slots : ndarray, shape (B, N, 2)
+        Aligned slot of every robot, ``R_m r_i + t_m``, metres.
+    """
+
+    angle: np.ndarray
+    centroid: np.ndarray
+    slots: np.ndarray
+
+
+def kabsch_align(positions: np.ndarray, formations: FormationSet) -> KabschFit:
+    """Fit each formation's template to ``(B, N, 2|3)`` positions in closed form."""
+    p = positions[..., :2]
+    c = centroids(p, formations)
+    q = p - c[:, formations.group]
+    r = formations.offsets
+    cross = r[:, 0] * q[..., 1] - r[:, 1] * q[..., 0]
+    dot = r[:, 0] * q[..., 0] + r[:, 1] * q[..., 1]
+    angle = np.arctan2(cross @ formations.onehot, dot @ formations.onehot)
+    ca, sa = np.cos(angle)[:, formations.group], np.sin(angle)[:, formations.group]
+    slots = np.empty_like(p)
+    slots[..., 0] = ca * r[:, 0] - sa * r[:, 1]
+    slots[..., 1] = sa * r[:, 0] + ca * r[:, 1]
+    slots += c[:, formations.group]
+    return KabschFit(angle=angle, centroid=c, slots=slots)
+
+
+def formation_error(positions: np.ndarray, formations: FormationSet, fit: KabschFit | None = None) -> np.ndarray:
+    """RMS distance of each formation to its Kabsch-aligned template, ``sqrt(e_m)`` of Eq. (4).
+
+    Returns
+    -------
+    ndarray, shape (B, M)
+        Metres.
+    """
+    fit = kabsch_align(positions, formations) if fit is None else fit
+    sq = ((positions[..., :2] - fit.slots) ** 2).sum(-1)
+    return np.sqrt((sq @ formations.onehot) / formations.counts)
+
+
+def kabsch_project(poses: np.ndarray, formations: FormationSet, alpha: float) -> np.ndarray:
+    """Move each robot a fraction ``alpha`` toward its aligned slot (headings unchanged).
+
+    The optimal alignment is invariant under this move, so the RMS formation error becomes
+    exactly ``(1 - alpha)`` times what it was.
+
+    Parameters
+    ----------
+    poses : ndarray, shape (B, N, 3)
+    formations : FormationSet
+    alpha : float
+        In [0, 1].
+
+    Returns
+    -------
+    ndarray, shape (B, N, 3)
+    """
+    fit = kabsch_align(poses, formations)
+    out = poses.copy()
+    out[..., :2] += alpha * (fit.slots - poses[..., :2])
+    return out
+
+
+@dataclass(frozen=True)
+class KabschProjection:
+    """The paper's state projection stage (applied after the dynamics step).
+
+    Parameters
+    ----------
+    alpha : float
+        Fraction of the way to the aligned slot, in [0, 1] (paper: 0.8).
+    """
+
+    alpha: float = 0.8
+    name: str = "state"
+
+    def project(self, poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 - World, avoid import cycle
+        """Project ``(B, N, 3)`` poses of ``world``'s formations."""
+        return kabsch_project(poses, world.formations, self.alpha)

@@ -1,0 +1,69 @@
+"""Name -> factory registries for every swappable stage, resolved lazily.
+
+Entries are ``"module:attribute"`` strings so that naming a stage imports only what it
+needs (torch for the learned correctors, casadi for NMPC). A factory is called with keyword
+options and returns the stage object. Add an entry with `register`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from formctl.errors import ConfigError
+
+__all__ = ["GUIDANCE", "FILTERS", "PROJECTIONS", "CONTROLLERS", "register", "resolve", "names"]
+
+GUIDANCE: dict[str, str] = {
+    "paper": "formctl.guidance.potential_field:PotentialFieldGuidance",
+    "virtual": "formctl.guidance.virtual_structure:VirtualStructureGuidance",
+    "nmpc": "formctl.guidance.nmpc:NmpcGuidance",
+}
+FILTERS: dict[str, str] = {
+    "central": "formctl.safety.cbf_qp:make_central_filter",
+    "decentral": "formctl.safety.cbf_qp:make_decentral_filter",
+}
+PROJECTIONS: dict[str, str] = {
+    "state": "formctl.kabsch:KabschProjection",
+    "safe-state": "formctl.safety.projection:SafeKabschProjection",
+    "control": "formctl.safety.projection:make_control_projection",
+}
+CONTROLLERS: dict[str, str] = {
+    "residual-td3": "formctl.rl.residual:load_shipped_td3",
+    "residual-ddpg": "formctl.rl.residual:load_shipped_ddpg",
+    "random": "formctl.rl.residual:RandomResidual",
+}
+
+_KINDS = {"guidance": GUIDANCE, "filter": FILTERS, "projection": PROJECTIONS, "controller": CONTROLLERS}
+
+
+def register(kind: str, name: str, target: str) -> None:
+    """Add or replace ``name`` in the registry ``kind`` (guidance, filter, projection, controller)."""
+    _KINDS[kind][name] = target
+
+
+def names(kind: str) -> list[str]:
+    """Registered names of ``kind``."""
+    return sorted(_KINDS[kind])
+
+
+def resolve(kind: str, name: str, **options: Any) -> Any:
+    """Build the stage registered as ``name``.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown name, or one whose module is not available (e.g. the ``rl`` extra is
+        not installed); the message says which.
+    """
+    table = _KINDS[kind]
+    if name not in table:
+        raise ConfigError(f"--{kind}: unknown {kind} {name!r}; choose from {', '.join(sorted(table))}")
+    module, _, attr = table[name].partition(":")
+    try:
+        factory = getattr(importlib.import_module(module), attr)
+    except ModuleNotFoundError as exc:
+        raise ConfigError(f"--{kind} {name}: needs {exc.name!r}, which is not installed or not built yet") from None
+    except AttributeError:
+        raise ConfigError(f"--{kind} {name}: {table[name]} does not exist") from None
+    return factory(**options)
