@@ -31,7 +31,8 @@ PROJECTIONS: dict[str, str] = {
 CONTROLLERS: dict[str, str] = {
     "residual-td3": "formctl.rl.residual:load_shipped_td3",
     "residual-ddpg": "formctl.rl.residual:load_shipped_ddpg",
-    "random": "formctl.rl.residual:RandomResidual",
+    "random": "formctl.correctors:RandomResidual",
+    "zero": "formctl.correctors:ZeroResidual",
 }
 
 _KINDS = {"guidance": GUIDANCE, "filter": FILTERS, "projection": PROJECTIONS, "controller": CONTROLLERS}

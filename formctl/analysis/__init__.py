@@ -1,0 +1,1 @@
+"""Analysis: plots, evaluation tables, bounded-perturbation checks, linear analysis."""

@@ -1,0 +1,127 @@
+"""Build a `Pipeline` from names (what the CLI and config files use).
+
+`PipelineSpec` is the typed, validated description of a pipeline: which guidance law,
+corrector, safety filter, QP solver and projection, and whether the disturbance is on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from formctl.dynamics import GaussianDisturbance
+from formctl.errors import ConfigError
+from formctl.pipeline import Pipeline, UnicyclePlant
+from formctl.registry import CONTROLLERS, FILTERS, GUIDANCE, PROJECTIONS, resolve
+
+__all__ = ["PipelineSpec", "build_pipeline", "PROJECTION_MODES", "FILTER_MODES"]
+
+PROJECTION_MODES = ("state", "safe-state", "control", "off")
+FILTER_MODES = ("none", "central", "decentral")
+
+
+@dataclass(frozen=True)
+class PipelineSpec:
+    """Names and options of every stage.
+
+    Attributes
+    ----------
+    guidance : str
+        A registered guidance law (``paper``, ``virtual``, ``nmpc``).
+    controller : str or None
+        ``None`` for guidance only; a registered corrector name (``residual-td3``, ``random``)
+        or the path of a checkpoint.
+    filter : str
+        ``none``, ``central`` or ``decentral``.
+    solver : str or None
+        QP backend for the filter (default: the filter's own default).
+    projection : str
+        ``state`` (the paper's Kabsch projection), ``safe-state``, ``control`` or ``off``.
+    alpha : float
+        Projection fraction in [0, 1].
+    noise : bool
+        The paper's Gaussian disturbance.
+    gate : str
+        ``min-rule`` (the paper's adaptive gate) or ``none`` (lambda = 1).
+    gate_scale, lambda_min : float
+        Gate parameters (m, dimensionless).
+    """
+
+    guidance: str = "paper"
+    controller: str | None = None
+    filter: str = "none"
+    solver: str | None = None
+    projection: str = "state"
+    alpha: float = 0.8
+    noise: bool = False
+    gate: str = "min-rule"
+    gate_scale: float = 2.5
+    lambda_min: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.guidance not in GUIDANCE:
+            raise ConfigError(f"--guidance: unknown guidance {self.guidance!r}; choose from {', '.join(sorted(GUIDANCE))}")
+        if self.filter not in FILTER_MODES:
+            raise ConfigError(f"--filter: unknown filter {self.filter!r}; choose from {', '.join(FILTER_MODES)}")
+        if self.projection not in PROJECTION_MODES:
+            raise ConfigError(
+                f"--projection: unknown projection {self.projection!r}; choose from {', '.join(PROJECTION_MODES)}"
+            )
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ConfigError(f"--alpha: must be in [0, 1], got {self.alpha}")
+        if self.gate not in ("min-rule", "none"):
+            raise ConfigError(f"--gate: unknown gate {self.gate!r}; choose from min-rule, none")
+        if self.controller is not None and self.controller not in CONTROLLERS and not Path(self.controller).exists():
+            raise ConfigError(
+                f"--controller: {self.controller!r} is neither a registered controller "
+                f"({', '.join(sorted(CONTROLLERS))}) nor an existing checkpoint file"
+            )
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain dict (for result files)."""
+        return asdict(self)
+
+
+def build_pipeline(spec: PipelineSpec) -> Pipeline:
+    """Instantiate the stages named by ``spec``.
+
+    Raises
+    ------
+    ConfigError
+        If a named stage is unknown or its optional dependency is missing.
+    """
+    from formctl.safety.gate import ConstantGate, ResidualGate
+
+    guidance = resolve("guidance", spec.guidance)
+    corrector = gate = None
+    if spec.controller is not None:
+        if spec.controller in CONTROLLERS:
+            corrector = resolve("controller", spec.controller)
+        else:
+            CONTROLLERS.setdefault("checkpoint", "formctl.rl.residual:load_corrector")
+            corrector = resolve("controller", "checkpoint", path=spec.controller)
+        gate = ResidualGate(spec.gate_scale, spec.lambda_min) if spec.gate == "min-rule" else ConstantGate(1.0)
+    safety_filter = None
+    if spec.filter != "none":
+        opts = {} if spec.solver is None else {"solver": spec.solver}
+        safety_filter = resolve("filter", spec.filter, **opts)
+    projection = None
+    terms: tuple = ()
+    if spec.projection in ("state", "safe-state"):
+        projection = resolve("projection", spec.projection, alpha=spec.alpha)
+    elif spec.projection == "control":
+        terms = (resolve("projection", "control", alpha=spec.alpha),)
+    plant = UnicyclePlant(GaussianDisturbance() if spec.noise else None)
+    return Pipeline(
+        guidance=guidance,
+        corrector=corrector,
+        gate=gate,
+        control_terms=terms,
+        safety_filter=safety_filter,
+        plant=plant,
+        projection=projection,
+    )
+
+
+_ = (FILTERS, PROJECTIONS)  # registries consulted through `resolve`

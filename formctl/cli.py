@@ -1,0 +1,72 @@
+"""The ``formctl`` command line: one entry point, subcommands with shared flag names.
+
+Exit codes: 0 success, 2 bad input (one line naming the problem, no traceback), 1 any
+other failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from formctl.errors import ConfigError, FormctlError
+
+__all__ = ["main", "SUBCOMMANDS"]
+
+#: Modules that provide subcommands (``add_parser`` + ``main``); missing ones are skipped, so a
+#: subcommand appears as soon as its module exists.
+SUBCOMMANDS = (
+    "formctl.commands.run",
+    "formctl.commands.demo",
+    "formctl.commands.compare",
+    "formctl.commands.train",
+    "formctl.commands.eval",
+    "formctl.commands.ablate",
+    "formctl.commands.reproduce",
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        self.exit(2, f"formctl: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every available subcommand."""
+    parser = _Parser(prog="formctl", description="Rigid multi-formation control of wheeled mobile robots.")
+    from formctl import __version__
+
+    parser.add_argument("--version", action="version", version=f"formctl {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name in SUBCOMMANDS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"formctl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("formctl: interrupted; finished results are saved, run again to resume", file=sys.stderr)
+        return 130
+    except FormctlError as exc:
+        print(f"formctl: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the ``formctl`` command line; each module has ``add_parser`` and ``main``."""

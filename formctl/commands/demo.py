@@ -1,0 +1,45 @@
+"""``formctl demo``: the built-in paper scenario, a trajectory PNG and a table."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from formctl.analysis.plots import plot_trajectories
+from formctl.builder import PipelineSpec, build_pipeline
+from formctl.commands.common import evaluate, format_table
+from formctl.io import load_episode
+from formctl.scenario import paper_scenario
+
+#: The demo's pipeline: the safe default of the library.
+DEMO_DEFAULTS = {"guidance": "paper", "filter": "none", "projection": "state"}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``demo``."""
+    p = sub.add_parser("demo", help="run the paper scenario and draw it")
+    p.add_argument("--controller", default=None, help="residual corrector (residual-td3, residual-ddpg) or checkpoint")
+    p.add_argument("--guidance", default=DEMO_DEFAULTS["guidance"])
+    p.add_argument("--filter", default=DEMO_DEFAULTS["filter"])
+    p.add_argument("--solver", default=None)
+    p.add_argument("--projection", default=DEMO_DEFAULTS["projection"])
+    p.add_argument("--noise", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run one episode of the paper preset, save it, draw it, print its metrics."""
+    spec = PipelineSpec(guidance=args.guidance, controller=args.controller, filter=args.filter, solver=args.solver,
+                        projection=args.projection, noise=args.noise)
+    pipeline = build_pipeline(spec)
+    out = Path(args.out)
+    meta = {"config": {"scenario": "paper", "pipeline": spec.as_dict(), "seed": args.seed}}
+    doc = evaluate([paper_scenario()], pipeline, [args.seed], out, meta=meta, overwrite=True, progress=False)
+    ep = doc["episodes"][0]
+    png = plot_trajectories(load_episode(out / ep["file"]), out / "trajectories.png",
+                            title=f"paper scenario: {spec.guidance}" + (f" + {spec.controller}" if spec.controller else ""))
+    print(format_table({"paper": doc["summary"]}))
+    print(f"success={ep['success']} time_to_goal={ep['time_to_goal']} s; wrote {png} and {out / 'metrics.json'}")
+    return 0

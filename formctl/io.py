@@ -1,0 +1,168 @@
+"""Episode files (`.npz`), `metrics.json`, and atomic writes.
+
+The episode schema is the DESIGN.md contract: ``poses (K+1, N, 3)``, ``controls (K, N, 2)``,
+``group (N,)``, ``offsets (N, 2)``, ``goals (M, 2)``, ``obstacles (L, 3)``,
+``workspace (4,)`` and the scalars ``dt``, ``d_min``, ``d_safe``, ``d_group``,
+``robot_radius``, ``goal_radius``, ``alpha``, ``seed``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from formctl.errors import ConfigError
+from formctl.formations import FormationSet
+from formctl.scenario import World
+
+__all__ = [
+    "EPISODE_KEYS",
+    "atomic_write",
+    "atomic_write_text",
+    "save_episode",
+    "load_episode",
+    "episode_world",
+    "write_metrics",
+    "read_metrics",
+]
+
+EPISODE_KEYS = (
+    "poses", "controls", "group", "offsets", "goals", "obstacles", "workspace",
+    "dt", "d_min", "d_safe", "d_group", "robot_radius", "goal_radius", "alpha", "seed",
+)
+
+
+@contextmanager
+def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
+    """Write ``path`` through a temporary file in the same folder, renamed into place on success.
+
+    A crash mid-write leaves the previous file untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Atomically write a text file."""
+    with atomic_write(path, "w") as fh:
+        fh.write(text)
+
+
+def save_episode(
+    path: str | Path, poses: np.ndarray, controls: np.ndarray, world: World, *, env: int = 0, alpha: float, seed: int
+) -> None:
+    """Write one episode of ``world`` (environment ``env``) in the DESIGN.md schema.
+
+    Parameters
+    ----------
+    path : path
+    poses : ndarray, shape (K+1, N, 3)
+    controls : ndarray, shape (K, N, 2)
+    world : World
+    env : int
+        Which environment of ``world`` supplies goals and obstacles.
+    alpha : float
+        Projection fraction (0 when the projection is off).
+    seed : int
+    """
+    if poses.shape[0] != controls.shape[0] + 1:
+        raise ValueError(f"poses has {poses.shape[0]} rows, need controls rows + 1 = {controls.shape[0] + 1}")
+    data = {
+        "poses": np.asarray(poses, float),
+        "controls": np.asarray(controls, float),
+        "group": world.formations.group.astype(np.int64),
+        "offsets": world.formations.offsets,
+        "goals": world.goals[env],
+        "obstacles": world.obstacles[env],
+        "workspace": world.workspace,
+        "dt": np.float64(world.dt),
+        "d_min": np.float64(world.d_min),
+        "d_safe": np.float64(world.d_safe),
+        "d_group": np.float64(world.d_group),
+        "robot_radius": np.float64(world.robot_radius),
+        "goal_radius": np.float64(world.goal_radius),
+        "alpha": np.float64(alpha),
+        "seed": np.int64(seed),
+    }
+    with atomic_write(path) as fh:
+        np.savez_compressed(fh, **data)
+
+
+def load_episode(path: str | Path) -> dict[str, np.ndarray]:
+    """Read an episode file; refuses one that lacks a schema key (named in the error)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a readable episode file ({exc})") from None
+    missing = [k for k in EPISODE_KEYS if k not in data]
+    if missing:
+        raise ConfigError(f"{path}: not a formctl episode, missing {', '.join(missing)}")
+    return data
+
+
+def episode_world(data: dict[str, np.ndarray], horizon: int | None = None) -> World:
+    """A batch-1 `World` rebuilt from an episode file's contents."""
+    group = data["group"].astype(np.int64)
+    m = int(group.max()) + 1
+    fs = FormationSet(offsets=data["offsets"], group=group, names=tuple(f"formation{i}" for i in range(m)))
+    poses = data["poses"]
+    return World(
+        formations=fs,
+        goals=data["goals"][None],
+        obstacles=data["obstacles"].reshape(1, -1, 3),
+        start=poses[:1],
+        workspace=data["workspace"],
+        dt=float(data["dt"]),
+        horizon=int(horizon if horizon is not None else len(poses) - 1),
+        goal_radius=float(data["goal_radius"]),
+        v_max=float("inf"),
+        omega_max=float("inf"),
+        robot_radius=float(data["robot_radius"]),
+        d_min=float(data["d_min"]),
+        d_safe=float(data["d_safe"]),
+        d_group=float(data["d_group"]),
+    )
+
+
+def write_metrics(path: str | Path, episodes: list[dict[str, Any]], extra: dict[str, Any] | None = None,
+                  summarize: Callable[[list[dict[str, Any]]], dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Atomically write ``metrics.json`` ``{"episodes": [...], "summary": {...}, **extra}``."""
+    from formctl.metrics import summarize as default_summarize
+
+    doc = {"episodes": episodes, "summary": (summarize or default_summarize)(episodes)}
+    if extra:
+        doc.update(extra)
+    atomic_write_text(path, json.dumps(doc, indent=2, default=_json_default) + "\n")
+    return doc
+
+
+def read_metrics(path: str | Path) -> dict[str, Any]:
+    """Read a ``metrics.json``."""
+    return json.loads(Path(path).read_text())
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
