@@ -1,0 +1,401 @@
+"""Virtual-structure formation guidance: a rigid body per formation, slot tracking per robot.
+
+Each formation is a rigid body: its centroid and orientation are the Kabsch frame of the
+robots (the same frame the projection uses), so when tracking is good the projection has
+nothing left to do. Per step:
+
+1. **Body motion.** The centroid follows a path planned at reset on the visibility graph of
+   the obstacles inflated by the formation's radius, ``d_safe`` and a planning margin
+   (`plan_paths`): a pure-pursuit carrot along the path at the cruise speed, slowing
+   linearly near the goal. Formations closer than ``d_group + group_influence`` push each
+   other apart with a repulsive and a swirling (90 degrees rotated) term, so two formations
+   meeting head on pass each other instead of stalling; near an inflated obstacle the
+   inward part of the body velocity is removed. The body slows when its robots lag their
+   slots (formation feedback). The orientation is steered back to its start value.
+2. **Slot tracking.** Every robot tracks its slot (moving with the body velocity and
+   rotation) with the look-ahead feedback linearisation of `formctl.guidance.design`; the
+   gain comes from the discrete LQR design there, not from hand tuning.
+
+Vectorised over environments, formations and robots; the only loop is the path search at
+reset (one small graph search per environment and formation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from scipy.sparse.csgraph import shortest_path
+
+from formctl.dynamics import THETA, wrap_angle
+from formctl.kabsch import KabschFit, kabsch_align
+from formctl.scenario import World
+
+__all__ = [
+    "VirtualStructureGains",
+    "VirtualStructureState",
+    "VirtualStructureGuidance",
+    "plan_paths",
+    "follow_paths",
+    "track_slots",
+    "default_track_gain",
+]
+
+
+@lru_cache(maxsize=8)
+def default_track_gain(dt: float = 0.2, lookahead: float = 0.2) -> float:
+    """LQR slot-tracking gain (1/s) of `design_tracking_gains` for this step and look-ahead."""
+    from formctl.guidance.design import DEFAULT_DESIGN, design_tracking_gains
+
+    opts = {**DEFAULT_DESIGN, "dt": dt, "lookahead": lookahead}
+    return design_tracking_gains(**opts).gain
+
+
+@dataclass(frozen=True)
+class VirtualStructureGains:
+    """Parameters of the virtual-structure law.
+
+    Attributes
+    ----------
+    cruise_speed : float
+        Body speed along the path, m/s (leaves ``v_max - cruise_speed`` for tracking).
+    goal_gain : float
+        Within ``cruise_speed / goal_gain`` of the goal the body speed falls linearly, 1/s.
+    carrot : float
+        Pure-pursuit look-ahead along the path, m.
+    plan_margin : float
+        Extra clearance of the planned centroid path beyond formation radius + d_safe, m.
+    guard : float
+        Width of the zone outside an inflated obstacle where inward body motion is removed, m.
+    group_influence : float
+        Formations closer than ``d_group + group_influence`` push each other, m.
+    k_group : float
+        Push speed at ``d_group``, as a fraction of ``cruise_speed``.
+    swirl : float
+        Ratio of the tangential to the radial part of the push (shared rotation sense).
+    lag_slowdown : float
+        Body speed is divided by ``1 + lag_slowdown * max slot error`` (1/m).
+    heading_gain : float
+        Orientation feedback toward the start orientation, 1/s.
+    max_body_rate : float
+        Bound of the body rotation rate, rad/s.
+    lookahead : float
+        Look-ahead distance of the tracking law, m.
+    track_gain : float or None
+        Slot-tracking gain, 1/s; ``None`` takes the LQR design (`default_track_gain`).
+    align_speed : float
+        Below this slot speed the reference heading blends into the robot's own, m/s.
+    """
+
+    cruise_speed: float = 0.8
+    goal_gain: float = 1.0
+    carrot: float = 1.2
+    plan_margin: float = 0.35
+    guard: float = 0.4
+    group_influence: float = 1.2
+    k_group: float = 1.5
+    swirl: float = 1.0
+    lag_slowdown: float = 4.0
+    heading_gain: float = 0.5
+    max_body_rate: float = 0.3
+    lookahead: float = 0.2
+    track_gain: float | None = None
+    align_speed: float = 0.05
+
+
+@dataclass
+class VirtualStructureState:
+    """Internal state of the law for B environments and M formations.
+
+    Attributes
+    ----------
+    paths : ndarray, shape (B, M, W, 2)
+        Planned centroid waypoints (padded by repeating the goal), m.
+    arclength : ndarray, shape (B, M, W)
+        Cumulative path length at each waypoint, m.
+    progress : ndarray, shape (B, M)
+        Arc length reached so far (never decreases), m.
+    orientation : ndarray, shape (B, M)
+        Reference orientation of each template, rad.
+    body_velocity : ndarray, shape (B, M, 2)
+        Last commanded centroid velocity, m/s.
+    """
+
+    paths: np.ndarray
+    arclength: np.ndarray
+    progress: np.ndarray
+    orientation: np.ndarray
+    body_velocity: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+
+def inflated_radii(world: World, margin: float) -> np.ndarray:
+    """Obstacle radius plus formation radius, d_safe and ``margin``, ``(B, M, L)`` metres."""
+    rho = world.formations.radius()
+    return world.obstacles[:, None, :, 2] + rho[None, :, None] + world.d_safe + margin
+
+
+def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """``(P, P)`` bool: segment ``a_i -> b_j`` keeps every circle's centre at least its radius away."""
+    d = b[None, :, :] - a[:, None, :]
+    ll = (d**2).sum(-1)
+    rel = centres[None, None, :, :] - a[:, None, None, :]
+    t = np.clip((rel * d[:, :, None, :]).sum(-1) / np.maximum(ll, 1e-12)[..., None], 0.0, 1.0)
+    closest = a[:, None, None, :] + t[..., None] * d[:, :, None, :]
+    dist = np.linalg.norm(closest - centres[None, None], axis=-1)
+    return (dist >= radii).all(-1)
+
+
+def _plan_one(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: np.ndarray, box: np.ndarray,
+              sides: int) -> np.ndarray:
+    """Shortest visibility-graph path ``(W, 2)`` from ``start`` to ``goal`` around circles."""
+    # A start or goal inside an inflated circle shrinks that circle so the search still runs.
+    radii = np.minimum(radii, np.linalg.norm(centres - start, axis=1) - 1e-3)
+    radii = np.minimum(radii, np.linalg.norm(centres - goal, axis=1) - 1e-3)
+    radii = np.maximum(radii, 0.0)
+    ang = 2 * np.pi * np.arange(sides) / sides
+    ring = np.stack([np.cos(ang), np.sin(ang)], -1)
+    # Vertices of a circumscribed polygon: edges between neighbours stay outside the circle.
+    verts = (centres[:, None, :] + (radii / np.cos(np.pi / sides) * 1.001)[:, None, None] * ring[None]).reshape(-1, 2)
+    inside = (np.linalg.norm(verts[:, None] - centres[None], axis=-1) < radii[None]).any(-1)
+    out = (verts[:, 0] < box[0]) | (verts[:, 0] > box[1]) | (verts[:, 1] < box[2]) | (verts[:, 1] > box[3])
+    pts = np.concatenate([start[None], goal[None], verts[~(inside | out)]])
+    clear = _segment_clear(pts, pts, centres, radii * (1 - 1e-6))
+    length = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    graph = np.where(clear, length, 0.0)
+    dist, pred = shortest_path(graph, method="D", directed=False, indices=0, return_predecessors=True)
+    if not np.isfinite(dist[1]):
+        return np.stack([start, goal])
+    node, order = 1, [1]
+    while node != 0:
+        node = pred[node]
+        order.append(node)
+    return pts[order[::-1]]
+
+
+def plan_paths(world: World, start: np.ndarray, margin: float = 0.35, sides: int = 16) -> np.ndarray:
+    """Plan every formation's centroid path around the inflated obstacles.
+
+    Parameters
+    ----------
+    world : World
+    start : ndarray, shape (B, M, 2)
+        Start centroids, m.
+    margin : float
+        Clearance beyond formation radius + d_safe, m.
+    sides : int
+        Vertices of the polygon around each obstacle.
+
+    Returns
+    -------
+    ndarray, shape (B, M, W, 2)
+        Waypoints from the start to the goal, padded with the goal.
+    """
+    radii = inflated_radii(world, margin)
+    rho = world.formations.radius()
+    xmin, xmax, ymin, ymax = world.workspace
+    paths = []
+    for b in range(world.batch):  # one small graph search per environment and formation
+        row = []
+        for m in range(world.formations.n_formations):
+            pad = rho[m] + 0.2
+            box = np.array([xmin + pad, xmax - pad, ymin + pad, ymax - pad])
+            row.append(_plan_one(start[b, m], world.goals[b, m], world.obstacles[b, :, :2], radii[b, m], box, sides))
+        paths.append(row)
+    w = max(len(p) for row in paths for p in row)
+    out = np.empty((world.batch, world.formations.n_formations, w, 2))
+    for b, row in enumerate(paths):
+        for m, p in enumerate(row):
+            out[b, m, : len(p)] = p
+            out[b, m, len(p) :] = p[-1]
+    return out
+
+
+def follow_paths(
+    centroid: np.ndarray, paths: np.ndarray, arclength: np.ndarray, progress: np.ndarray, carrot: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pure pursuit along the planned paths.
+
+    Parameters
+    ----------
+    centroid : ndarray, shape (B, M, 2)
+    paths : ndarray, shape (B, M, W, 2)
+    arclength : ndarray, shape (B, M, W)
+    progress : ndarray, shape (B, M)
+        Arc length reached so far, m.
+    carrot : float
+        Look-ahead along the path, m.
+
+    Returns
+    -------
+    target : ndarray, shape (B, M, 2)
+        The carrot point, m.
+    progress : ndarray, shape (B, M)
+        Updated arc length (non-decreasing), m.
+    remaining : ndarray, shape (B, M)
+        Path length left from the closest point plus the distance to it, m.
+    """
+    a, b = paths[..., :-1, :], paths[..., 1:, :]
+    seg = b - a
+    ll = np.maximum((seg**2).sum(-1), 1e-12)
+    t = np.clip(((centroid[..., None, :] - a) * seg).sum(-1) / ll, 0.0, 1.0)
+    foot = a + t[..., None] * seg
+    dist = np.linalg.norm(centroid[..., None, :] - foot, axis=-1)
+    k = np.argmin(dist, axis=-1)
+    s_here = np.take_along_axis(arclength[..., :-1] + t * np.sqrt(ll), k[..., None], -1)[..., 0]
+    gap = np.take_along_axis(dist, k[..., None], -1)[..., 0]
+    progress = np.maximum(progress, s_here)
+    total = arclength[..., -1]
+    s_target = np.minimum(progress + carrot, total)
+    j = np.clip((arclength[..., 1:] <= s_target[..., None]).sum(-1), 0, paths.shape[-2] - 2)
+    s0 = np.take_along_axis(arclength, j[..., None], -1)[..., 0]
+    p0 = np.take_along_axis(paths, j[..., None, None], -2)[..., 0, :]
+    p1 = np.take_along_axis(paths, (j + 1)[..., None, None], -2)[..., 0, :]
+    seg_len = np.linalg.norm(p1 - p0, axis=-1)
+    frac = np.clip((s_target - s0) / np.maximum(seg_len, 1e-12), 0.0, 1.0)
+    target = p0 + frac[..., None] * (p1 - p0)
+    return target, progress, total - progress + gap
+
+
+def track_slots(
+    poses: np.ndarray,
+    slots: np.ndarray,
+    slot_velocity: np.ndarray,
+    gain: float,
+    lookahead: float,
+    v_max: float,
+    omega_max: float,
+    align_speed: float = 0.05,
+) -> np.ndarray:
+    """Look-ahead feedback linearisation: every robot tracks its moving slot.
+
+    Parameters
+    ----------
+    poses : ndarray, shape (B, N, 3)
+    slots : ndarray, shape (B, N, 2)
+        Slot positions, m.
+    slot_velocity : ndarray, shape (B, N, 2)
+        Slot velocities, m/s (the feed-forward).
+    gain : float
+        Feedback gain on the look-ahead point error, 1/s.
+    lookahead : float
+        Look-ahead distance, m.
+    v_max, omega_max : float
+        Input bounds (m/s, rad/s).
+    align_speed : float
+        Slot speed below which the reference heading blends into the robot's own, m/s.
+
+    Returns
+    -------
+    ndarray, shape (B, N, 2)
+        ``[v, omega]``, clipped to the bounds.
+    """
+    th = poses[..., THETA]
+    head = np.stack([np.cos(th), np.sin(th)], -1)
+    # Reference heading: the slot's direction of travel, or the robot's own when the slot rests.
+    d = slot_velocity + align_speed * head
+    ref_head = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+    err = poses[..., :2] + lookahead * head - (slots + lookahead * ref_head)
+    up = slot_velocity - gain * err
+    u = np.empty(poses.shape[:-1] + (2,))
+    u[..., 0] = np.clip((head * up).sum(-1), -v_max, v_max)
+    u[..., 1] = np.clip((head[..., 0] * up[..., 1] - head[..., 1] * up[..., 0]) / lookahead, -omega_max, omega_max)
+    return u
+
+
+def slot_motion(fit: KabschFit, world: World, body_velocity: np.ndarray, body_rate: np.ndarray) -> np.ndarray:
+    """Velocity of every slot of rigid bodies moving at ``(B, M, 2)`` m/s and turning at ``(B, M)`` rad/s."""
+    g = world.group
+    rel = fit.slots - fit.centroid[:, g]
+    rot = np.stack([-rel[..., 1], rel[..., 0]], -1)
+    return body_velocity[:, g] + body_rate[:, g, None] * rot
+
+
+def group_push(centroid: np.ndarray, world: World, gains: VirtualStructureGains) -> np.ndarray:
+    """Repulsive-plus-swirl velocity between formations, ``(B, M, 2)`` m/s."""
+    m = centroid.shape[1]
+    if m < 2:
+        return np.zeros_like(centroid)
+    diff = centroid[:, :, None, :] - centroid[:, None, :, :]
+    dist = np.linalg.norm(diff, axis=-1)
+    dist[:, np.arange(m), np.arange(m)] = np.inf
+    unit = diff / np.maximum(dist, 1e-9)[..., None]
+    reach = world.d_group + gains.group_influence
+    mag = np.clip((reach - dist) / gains.group_influence, 0.0, None) * gains.k_group * gains.cruise_speed
+    swirl = np.stack([-unit[..., 1], unit[..., 0]], -1)
+    return (mag[..., None] * (unit + gains.swirl * swirl)).sum(2)
+
+
+def obstacle_guard(centroid: np.ndarray, velocity: np.ndarray, world: World, radii: np.ndarray, guard: float) -> np.ndarray:
+    """Remove the inward part of the body velocity near inflated obstacles, ``(B, M, 2)`` m/s."""
+    if world.obstacles.shape[1] == 0:
+        return velocity
+    diff = centroid[:, :, None, :] - world.obstacles[:, None, :, :2]
+    dist = np.linalg.norm(diff, axis=-1)
+    normal = diff / np.maximum(dist, 1e-9)[..., None]
+    # Weight 1 at (and inside) the inflated boundary, 0 at the guard distance.
+    wgt = np.clip(1.0 - (dist - radii) / guard, 0.0, 1.0)
+    for k in range(world.obstacles.shape[1]):  # L is small (obstacles, not robots); sequential keeps each cut exact
+        inward = np.minimum((velocity * normal[:, :, k]).sum(-1), 0.0)
+        velocity = velocity - (wgt[..., k] * inward)[..., None] * normal[:, :, k]
+    return velocity
+
+
+@dataclass(frozen=True)
+class VirtualStructureGuidance:
+    """Virtual-structure formation guidance (see the module docstring).
+
+    Parameters
+    ----------
+    gains : VirtualStructureGains
+    """
+
+    gains: VirtualStructureGains = VirtualStructureGains()
+    name: str = "virtual"
+
+    def track_gain(self, world: World) -> float:
+        """Slot-tracking gain in use, 1/s (the LQR design unless set in the gains)."""
+        g = self.gains
+        return g.track_gain if g.track_gain is not None else default_track_gain(float(world.dt), float(g.lookahead))
+
+    def reset(self, world: World, poses: np.ndarray) -> VirtualStructureState:
+        """Plan the centroid paths from the Kabsch frame of ``poses`` ``(B, N, 3)``."""
+        fit = kabsch_align(poses, world.formations)
+        paths = plan_paths(world, fit.centroid, self.gains.plan_margin)
+        seg = np.linalg.norm(np.diff(paths, axis=-2), axis=-1)
+        arc = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, -1)], -1)
+        return VirtualStructureState(
+            paths=paths, arclength=arc, progress=np.zeros(fit.angle.shape), orientation=fit.angle.copy(),
+            body_velocity=np.zeros(fit.centroid.shape),
+        )
+
+    def body_command(
+        self, fit: KabschFit, poses: np.ndarray, world: World, state: VirtualStructureState
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centroid velocity ``(B, M, 2)`` m/s, body rate ``(B, M)`` rad/s and updated progress ``(B, M)``."""
+        g = self.gains
+        c = fit.centroid
+        target, progress, remaining = follow_paths(c, state.paths, state.arclength, state.progress, g.carrot)
+        lag = np.sqrt(((poses[..., :2] - fit.slots) ** 2).sum(-1))
+        lag_max = (lag[:, :, None] * world.formations.onehot).max(1)
+        speed = np.minimum(g.cruise_speed, g.goal_gain * remaining) / (1.0 + g.lag_slowdown * lag_max)
+        to = target - c
+        v = to / np.maximum(np.linalg.norm(to, axis=-1, keepdims=True), 1e-9) * speed[..., None]
+        v = v + group_push(c, world, g)
+        v = obstacle_guard(c, v, world, inflated_radii(world, 0.0), g.guard)
+        sp = np.linalg.norm(v, axis=-1, keepdims=True)
+        v = v * np.minimum(1.0, 1.5 * g.cruise_speed / np.maximum(sp, 1e-9))
+        rate = np.clip(g.heading_gain * wrap_angle(state.orientation - fit.angle), -g.max_body_rate, g.max_body_rate)
+        return v, rate, progress
+
+    def command(
+        self, poses: np.ndarray, world: World, state: VirtualStructureState
+    ) -> tuple[np.ndarray, VirtualStructureState]:
+        """Proposed controls ``(B, N, 2)`` (m/s, rad/s) and the next state."""
+        g = self.gains
+        fit = kabsch_align(poses, world.formations)
+        v, rate, progress = self.body_command(fit, poses, world, state)
+        u = track_slots(poses, fit.slots, slot_motion(fit, world, v, rate), self.track_gain(world), g.lookahead,
+                        world.v_max, world.omega_max, g.align_speed)
+        nxt = VirtualStructureState(state.paths, state.arclength, progress, state.orientation, v)
+        return u, nxt
