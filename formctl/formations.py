@@ -107,6 +107,7 @@ class FormationSet:
     names: tuple[str, ...]
     onehot: np.ndarray = field(init=False, repr=False)
     counts: np.ndarray = field(init=False, repr=False)
+    starts: np.ndarray | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         m = len(self.names)
@@ -114,6 +115,10 @@ class FormationSet:
         onehot[np.arange(len(self.group)), self.group] = 1.0
         object.__setattr__(self, "onehot", onehot)
         object.__setattr__(self, "counts", onehot.sum(axis=0))
+        # first robot of each formation when every formation's robots are contiguous and ordered
+        ordered = bool(np.all(np.diff(self.group) >= 0)) and set(self.group.tolist()) == set(range(m))
+        starts = np.searchsorted(self.group, np.arange(m)) if ordered else None
+        object.__setattr__(self, "starts", starts)
 
     @classmethod
     def from_templates(cls, templates: Sequence[np.ndarray], names: Sequence[str] | None = None) -> FormationSet:

@@ -30,7 +30,9 @@ def centroids(positions: np.ndarray, formations: FormationSet) -> np.ndarray:
     -------
     ndarray, shape (B, M, 2)
     """
-    return np.einsum("bnk,nm->bmk", positions[..., :2], formations.onehot) / formations.counts[:, None]
+    if formations.starts is not None:  # contiguous groups: a segmented sum is much cheaper than einsum
+        return np.add.reduceat(positions[..., :2], formations.starts, axis=-2) / formations.counts[:, None]
+    return np.einsum("...nk,nm->...mk", positions[..., :2], formations.onehot) / formations.counts[:, None]
 
 
 @dataclass(frozen=True)
@@ -52,20 +54,25 @@ class KabschFit:
     slots: np.ndarray
 
 
+def _group_sum(values: np.ndarray, formations: FormationSet) -> np.ndarray:
+    """Sum ``(B, N)`` per-robot values over each formation, ``(B, M)``."""
+    if formations.starts is not None:
+        return np.add.reduceat(values, formations.starts, axis=-1)
+    return values @ formations.onehot
+
+
 def kabsch_align(positions: np.ndarray, formations: FormationSet) -> KabschFit:
     """Fit each formation's template to ``(B, N, 2|3)`` positions in closed form."""
-    p = positions[..., :2]
-    c = centroids(p, formations)
-    q = p - c[:, formations.group]
-    r = formations.offsets
-    cross = r[:, 0] * q[..., 1] - r[:, 1] * q[..., 0]
-    dot = r[:, 0] * q[..., 0] + r[:, 1] * q[..., 1]
-    angle = np.arctan2(cross @ formations.onehot, dot @ formations.onehot)
-    ca, sa = np.cos(angle)[:, formations.group], np.sin(angle)[:, formations.group]
-    slots = np.empty_like(p)
-    slots[..., 0] = ca * r[:, 0] - sa * r[:, 1]
-    slots[..., 1] = sa * r[:, 0] + ca * r[:, 1]
-    slots += c[:, formations.group]
+    g = formations.group
+    c = centroids(positions, formations)
+    qx = positions[..., 0] - c[..., g, 0]
+    qy = positions[..., 1] - c[..., g, 1]
+    rx, ry = formations.offsets[:, 0], formations.offsets[:, 1]
+    angle = np.arctan2(_group_sum(rx * qy - ry * qx, formations), _group_sum(rx * qx + ry * qy, formations))
+    ca, sa = np.cos(angle)[..., g], np.sin(angle)[..., g]
+    slots = np.empty(positions.shape[:-1] + (2,))
+    slots[..., 0] = ca * rx - sa * ry + c[..., g, 0]
+    slots[..., 1] = sa * rx + ca * ry + c[..., g, 1]
     return KabschFit(angle=angle, centroid=c, slots=slots)
 
 
@@ -78,8 +85,10 @@ def formation_error(positions: np.ndarray, formations: FormationSet, fit: Kabsch
         Metres.
     """
     fit = kabsch_align(positions, formations) if fit is None else fit
-    sq = ((positions[..., :2] - fit.slots) ** 2).sum(-1)
-    return np.sqrt((sq @ formations.onehot) / formations.counts)
+    dx = positions[..., 0] - fit.slots[..., 0]
+    dy = positions[..., 1] - fit.slots[..., 1]
+    sq = dx * dx + dy * dy
+    return np.sqrt(_group_sum(sq, formations) / formations.counts)
 
 
 def kabsch_project(poses: np.ndarray, formations: FormationSet, alpha: float) -> np.ndarray:

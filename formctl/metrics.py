@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from formctl._kernels import count_pairs_below
 from formctl.formations import FormationSet
 from formctl.kabsch import centroids, formation_error
 
@@ -53,16 +54,16 @@ class RewardWeights:
 
 def pair_distances(positions: np.ndarray) -> np.ndarray:
     """Distances between robot centres, ``(B, N, N)`` metres, from ``(B, N, 2|3)``."""
-    d = positions[..., None, :2] - positions[..., None, :, :2]
-    return np.sqrt((d**2).sum(-1))
+    dx = positions[..., :, None, 0] - positions[..., None, :, 0]
+    dy = positions[..., :, None, 1] - positions[..., None, :, 1]
+    return np.sqrt(dx * dx + dy * dy)
 
 
-def robot_pair_collisions(positions: np.ndarray, d_min: float, distances: np.ndarray | None = None) -> np.ndarray:
-    """Number of robot pairs i < j closer than ``d_min`` metres, ``(B,)`` int."""
-    d = pair_distances(positions) if distances is None else distances
-    n = d.shape[-1]
-    iu = np.triu_indices(n, 1)
-    return (d[..., iu[0], iu[1]] < d_min).sum(-1)
+def robot_pair_collisions(positions: np.ndarray, d_min: float) -> np.ndarray:
+    """Number of robot pairs i < j closer than ``d_min`` metres, ``(B,)`` int (any leading shape)."""
+    lead = positions.shape[:-2]
+    flat = positions.reshape(-1, *positions.shape[-2:])
+    return count_pairs_below(flat[..., 0], flat[..., 1], d_min).reshape(lead)
 
 
 def obstacle_distances(positions: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
@@ -70,8 +71,9 @@ def obstacle_distances(positions: np.ndarray, obstacles: np.ndarray) -> np.ndarr
 
     ``obstacles`` is ``(B, L, 3)`` ``[x, y, r]``.
     """
-    d = positions[..., :, None, :2] - obstacles[..., None, :, :2]
-    return np.sqrt((d**2).sum(-1))
+    dx = positions[..., :, None, 0] - obstacles[..., None, :, 0]
+    dy = positions[..., :, None, 1] - obstacles[..., None, :, 1]
+    return np.sqrt(dx * dx + dy * dy)
 
 
 def obstacle_contacts(positions: np.ndarray, obstacles: np.ndarray, robot_radius: float) -> np.ndarray:

@@ -440,7 +440,7 @@ def random_scenario(
         if len(obstacles) < n_obstacles:
             continue
 
-        def clear(p: np.ndarray, rad: float) -> bool:
+        def clear(p: np.ndarray, rad: float, obstacles: list[ObstacleSpec] = obstacles) -> bool:
             return all(
                 math.dist(p, o.center) > o.radius + rad + safety.d_safe + safety.d_min + 0.3 for o in obstacles
             )

@@ -15,14 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from formctl._kernels import obstacle_counts
 from formctl.dynamics import check_finite, clip_controls
 from formctl.kabsch import formation_error
 from formctl.metrics import (
     RewardWeights,
     goal_distances,
     group_separation_violations,
-    obstacle_distances,
-    pair_distances,
     robot_pair_collisions,
     step_reward,
 )
@@ -109,12 +108,8 @@ class Rollout:
 
 def _count_static(poses: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Collision and violation counts of ``(B, N, 3)`` poses: (pair collisions, contacts, margin, group)."""
-    d = pair_distances(poses)
-    pc = robot_pair_collisions(poses, world.d_min, d)
-    od = obstacle_distances(poses, world.obstacles)
-    r = world.obstacles[:, None, :, 2]
-    contacts = (od < r + world.robot_radius).sum((-1, -2))
-    margin = (od < r + world.d_safe).sum((-1, -2))
+    pc = robot_pair_collisions(poses, world.d_min)
+    contacts, margin = obstacle_counts(poses[..., 0], poses[..., 1], world.obstacles, world.robot_radius, world.d_safe)
     group = group_separation_violations(poses, world.formations, world.d_group)
     return pc, contacts, margin, group
 

@@ -6,7 +6,14 @@ import argparse
 from pathlib import Path
 
 from formctl.builder import build_pipeline
-from formctl.commands.common import add_episode_args, add_pipeline_args, evaluate, format_table, scenario_configs, spec_from_args
+from formctl.commands.common import (
+    add_episode_args,
+    add_pipeline_args,
+    evaluate,
+    format_table,
+    scenario_configs,
+    spec_from_args,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formctl._kernels import obstacle_repulsion, separation_velocity
 from formctl.dynamics import THETA, wrap_angle
 from formctl.kabsch import centroids
 from formctl.scenario import World
@@ -63,7 +64,7 @@ def desired_velocity_to_unicycle(
     v_des: np.ndarray, poses: np.ndarray, k_heading: float, v_max: float, omega_max: float
 ) -> np.ndarray:
     """Turn desired planar velocities ``(B, N, 2)`` (m/s) into unicycle controls ``(B, N, 2)``."""
-    speed = np.linalg.norm(v_des, axis=-1)
+    speed = np.sqrt(v_des[..., 0] ** 2 + v_des[..., 1] ** 2)
     err = wrap_angle(np.arctan2(v_des[..., 1], v_des[..., 0]) - poses[..., THETA])
     err = np.where(speed > 1e-9, err, 0.0)
     u = np.empty(poses.shape[:-1] + (2,))
@@ -92,38 +93,34 @@ class PotentialFieldGuidance:
         """Desired planar velocity of every robot, ``(B, N, 2)`` m/s."""
         g = self.gains
         fs = world.formations
-        p = poses[..., :2]
-        c = centroids(p, fs)
+        x, y = poses[..., 0], poses[..., 1]
+        c = centroids(poses, fs)
         to_goal = world.goals - c
-        dist = np.linalg.norm(to_goal, axis=-1, keepdims=True)
-        attract = to_goal / np.maximum(dist, 1e-9) * g.cruise_speed * np.minimum(1.0, dist / g.slow_radius)
+        dist = np.sqrt((to_goal**2).sum(-1))[..., None]
+        attract = to_goal * (g.cruise_speed * np.minimum(1.0 / np.maximum(dist, 1e-9), 1.0 / g.slow_radius))
         v = attract[:, fs.group]
+        vx, vy = v[..., 0], v[..., 1]
 
         if world.obstacles.shape[1]:
-            diff = p[:, :, None, :] - world.obstacles[:, None, :, :2]
-            d = np.linalg.norm(diff, axis=-1)
-            h = np.maximum(d - world.obstacles[:, None, :, 2] - world.d_safe, 0.05)
-            mag = np.where(h < g.obstacle_influence, g.k_obstacle * (1.0 / h - 1.0 / g.obstacle_influence) / h**2, 0.0)
-            v += (mag[..., None] * diff / np.maximum(d, 1e-9)[..., None]).sum(2)
+            ox, oy = obstacle_repulsion(x, y, world.obstacles, world.d_safe, g.k_obstacle, g.obstacle_influence)
+            vx = vx + ox
+            vy = vy + oy
 
-        diff = p[:, :, None, :] - p[:, None, :, :]
-        d = np.linalg.norm(diff, axis=-1)
-        n = p.shape[1]
-        d[:, np.arange(n), np.arange(n)] = np.inf
-        dc = np.maximum(d, 0.05)
-        mag = np.where(d < g.separation_distance, g.k_separation * (1.0 / dc - 1.0 / g.separation_distance) / dc**2, 0.0)
-        v += (mag[..., None] * diff / dc[..., None]).sum(2)
+        sx, sy = separation_velocity(x, y, g.k_separation, g.separation_distance)
+        vx = vx + sx
+        vy = vy + sy
 
         if fs.n_formations > 1:
-            cd = c[:, :, None, :] - c[:, None, :, :]
-            dd = np.linalg.norm(cd, axis=-1)
-            m = fs.n_formations
-            dd[:, np.arange(m), np.arange(m)] = np.inf
+            cx = c[..., 0][:, :, None] - c[..., 0][:, None, :]
+            cy = c[..., 1][:, :, None] - c[..., 1][:, None, :]
+            dd = np.sqrt(cx * cx + cy * cy)
             reach = world.d_group + g.group_influence
-            mag = np.where(dd < reach, g.k_group * (reach - dd), 0.0)
-            push = (mag[..., None] * cd / np.maximum(dd, 1e-9)[..., None]).sum(2)
-            v += push[:, fs.group]
-        return v
+            mag = g.k_group * np.maximum(reach - dd, 0.0) / np.maximum(dd, 1e-9)
+            m = fs.n_formations
+            mag[:, np.arange(m), np.arange(m)] = 0.0
+            vx = vx + (mag * cx).sum(-1)[:, fs.group]
+            vy = vy + (mag * cy).sum(-1)[:, fs.group]
+        return np.stack([vx, vy], axis=-1)
 
     def command(self, poses: np.ndarray, world: World, state: None) -> tuple[np.ndarray, None]:
         """Proposed controls ``(B, N, 2)``."""

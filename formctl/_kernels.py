@@ -1,0 +1,158 @@
+"""Compiled pairwise kernels (numba) for the hot loops of the batched rollout.
+
+Pairwise robot terms are O(B N^2); numpy would materialise ``(B, N, N)`` temporaries several
+times per step, which dominated the rollout time. These kernels visit each pair once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["separation_velocity", "count_pairs_below", "obstacle_repulsion", "obstacle_counts"]
+
+
+@njit(cache=True)
+def _separation(x, y, k, d_sep, d_floor, vx, vy):  # pragma: no cover - compiled
+    nb, n = x.shape
+    for b in range(nb):
+        for i in range(n):
+            for j in range(i + 1, n):
+                ex = x[b, i] - x[b, j]
+                ey = y[b, i] - y[b, j]
+                d = np.sqrt(ex * ex + ey * ey)
+                if d < d_sep:
+                    dc = max(d, d_floor)
+                    mag = k * (1.0 / dc - 1.0 / d_sep) / (dc * dc * dc)
+                    vx[b, i] += mag * ex
+                    vy[b, i] += mag * ey
+                    vx[b, j] -= mag * ex
+                    vy[b, j] -= mag * ey
+
+
+def separation_velocity(
+    x: np.ndarray, y: np.ndarray, k: float, d_sep: float, d_floor: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
+    """Khatib repulsion between robots closer than ``d_sep``: ``k (1/d - 1/d_sep) / d^2`` along the offset.
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (B, N)
+        Positions, metres.
+    k : float
+        Gain, m^3/s.
+    d_sep : float
+        Influence distance, metres.
+    d_floor : float
+        Distances are floored here to keep the term bounded, metres.
+
+    Returns
+    -------
+    (vx, vy) : ndarrays, shape (B, N)
+        Velocity contributions, m/s.
+    """
+    vx = np.zeros(x.shape)
+    vy = np.zeros(x.shape)
+    _separation(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                float(k), float(d_sep), float(d_floor), vx, vy)
+    return vx, vy
+
+
+@njit(cache=True)
+def _count_below(x, y, thr, out):  # pragma: no cover - compiled
+    nb, n = x.shape
+    t2 = thr * thr
+    for b in range(nb):
+        c = 0
+        for i in range(n):
+            for j in range(i + 1, n):
+                ex = x[b, i] - x[b, j]
+                ey = y[b, i] - y[b, j]
+                if ex * ex + ey * ey < t2:
+                    c += 1
+        out[b] = c
+
+
+def count_pairs_below(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
+    """Number of pairs i < j closer than ``threshold`` metres per environment, ``(B,)`` int."""
+    out = np.zeros(x.shape[0], dtype=np.int64)
+    _count_below(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                 float(threshold), out)
+    return out
+
+
+@njit(cache=True)
+def _obstacle_repulsion(x, y, obs, d_safe, k, h0, h_floor, vx, vy):  # pragma: no cover - compiled
+    nb, n = x.shape
+    nl = obs.shape[1]
+    for b in range(nb):
+        for i in range(n):
+            for m in range(nl):
+                ex = x[b, i] - obs[b, m, 0]
+                ey = y[b, i] - obs[b, m, 1]
+                d = np.sqrt(ex * ex + ey * ey)
+                h = max(d - obs[b, m, 2] - d_safe, h_floor)
+                if h < h0 and d > 1e-9:
+                    mag = k * (1.0 / h - 1.0 / h0) / (h * h * d)
+                    vx[b, i] += mag * ex
+                    vy[b, i] += mag * ey
+
+
+def obstacle_repulsion(
+    x: np.ndarray, y: np.ndarray, obstacles: np.ndarray, d_safe: float, k: float, h0: float, h_floor: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
+    """Khatib repulsion from circular obstacles: ``k (1/h - 1/h0) / h^2`` for clearance ``h < h0``.
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (B, N)
+        Positions, metres.
+    obstacles : ndarray, shape (B, L, 3)
+        ``[x, y, r]``, metres.
+    d_safe : float
+        Margin added to every radius, metres; clearance ``h = ||p - o|| - r - d_safe``.
+    k, h0, h_floor : float
+        Gain (m^3/s), influence clearance (m) and clearance floor (m).
+
+    Returns
+    -------
+    (vx, vy) : ndarrays, shape (B, N), m/s
+    """
+    vx = np.zeros(x.shape)
+    vy = np.zeros(x.shape)
+    _obstacle_repulsion(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                        np.ascontiguousarray(obstacles, dtype=np.float64), float(d_safe), float(k), float(h0),
+                        float(h_floor), vx, vy)
+    return vx, vy
+
+
+@njit(cache=True)
+def _obstacle_counts(x, y, obs, r_contact, r_margin, contacts, margin):  # pragma: no cover - compiled
+    nb, n = x.shape
+    nl = obs.shape[1]
+    for b in range(nb):
+        c = 0
+        v = 0
+        for i in range(n):
+            for m in range(nl):
+                ex = x[b, i] - obs[b, m, 0]
+                ey = y[b, i] - obs[b, m, 1]
+                d = np.sqrt(ex * ex + ey * ey)
+                if d < obs[b, m, 2] + r_contact:
+                    c += 1
+                if d < obs[b, m, 2] + r_margin:
+                    v += 1
+        contacts[b] = c
+        margin[b] = v
+
+
+def obstacle_counts(
+    x: np.ndarray, y: np.ndarray, obstacles: np.ndarray, r_contact: float, r_margin: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robot-obstacle pairs closer than ``r_l + r_contact`` and than ``r_l + r_margin``, each ``(B,)`` int."""
+    contacts = np.zeros(x.shape[0], dtype=np.int64)
+    margin = np.zeros(x.shape[0], dtype=np.int64)
+    _obstacle_counts(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                     np.ascontiguousarray(obstacles, dtype=np.float64), float(r_contact), float(r_margin),
+                     contacts, margin)
+    return contacts, margin
