@@ -67,9 +67,14 @@ class VirtualStructureGains:
     plan_margin : float
         Extra clearance of the planned centroid path beyond formation radius + d_safe, m.
     guard : float
-        Width of the zone outside an inflated obstacle where inward body motion is removed, m.
+        Width of the zone outside an inflated obstacle (or ``d_group + group_margin``) where
+        inward body motion is removed, m.
+    guard_margin : float
+        Clearance beyond formation radius + d_safe at which inward body motion is fully removed, m.
     group_influence : float
         Formations closer than ``d_group + group_influence`` push each other, m.
+    group_margin : float
+        Formations closer than ``d_group + group_margin`` may not approach further, m.
     k_group : float
         Push speed at ``d_group``, as a fraction of ``cruise_speed``.
     swirl : float
@@ -92,8 +97,10 @@ class VirtualStructureGains:
     goal_gain: float = 1.0
     carrot: float = 1.2
     plan_margin: float = 0.35
-    guard: float = 0.4
-    group_influence: float = 1.2
+    guard: float = 0.6
+    guard_margin: float = 0.1
+    group_influence: float = 0.45
+    group_margin: float = 0.1
     k_group: float = 1.5
     swirl: float = 1.0
     lag_slowdown: float = 4.0
@@ -326,6 +333,24 @@ def group_push(centroid: np.ndarray, world: World, gains: VirtualStructureGains)
     return (mag[..., None] * (unit + gains.swirl * swirl)).sum(2)
 
 
+def group_guard(centroid: np.ndarray, velocity: np.ndarray, world: World, margin: float, guard: float) -> np.ndarray:
+    """Remove each formation's velocity toward formations nearer than ``d_group + margin + guard``, ``(B, M, 2)``.
+
+    Each formation takes away its own closing component (weight 1 within ``d_group + margin``),
+    so the pair cannot close in further; the swirl of `group_push` keeps them sliding past.
+    """
+    m = centroid.shape[1]
+    if m < 2:
+        return velocity
+    diff = centroid[:, :, None, :] - centroid[:, None, :, :]
+    dist = np.linalg.norm(diff, axis=-1)
+    dist[:, np.arange(m), np.arange(m)] = np.inf
+    normal = diff / np.maximum(dist, 1e-9)[..., None]
+    wgt = np.clip(1.0 - (dist - world.d_group - margin) / guard, 0.0, 1.0)
+    inward = np.minimum((velocity[:, :, None, :] * normal).sum(-1), 0.0)
+    return velocity - ((wgt * inward)[..., None] * normal).sum(2)
+
+
 def obstacle_guard(centroid: np.ndarray, velocity: np.ndarray, world: World, radii: np.ndarray, guard: float) -> np.ndarray:
     """Remove the inward part of the body velocity near inflated obstacles, ``(B, M, 2)`` m/s."""
     if world.obstacles.shape[1] == 0:
@@ -382,7 +407,8 @@ class VirtualStructureGuidance:
         to = target - c
         v = to / np.maximum(np.linalg.norm(to, axis=-1, keepdims=True), 1e-9) * speed[..., None]
         v = v + group_push(c, world, g)
-        v = obstacle_guard(c, v, world, inflated_radii(world, 0.0), g.guard)
+        v = group_guard(c, v, world, g.group_margin, g.guard)
+        v = obstacle_guard(c, v, world, inflated_radii(world, g.guard_margin), g.guard)
         sp = np.linalg.norm(v, axis=-1, keepdims=True)
         v = v * np.minimum(1.0, 1.5 * g.cruise_speed / np.maximum(sp, 1e-9))
         rate = np.clip(g.heading_gain * wrap_angle(state.orientation - fit.angle), -g.max_body_rate, g.max_body_rate)
