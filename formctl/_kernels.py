@@ -74,7 +74,7 @@ def _count_below(x, y, thr, out):  # pragma: no cover - compiled
 
 
 def count_pairs_below(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
-    """Number of pairs i < j closer than ``threshold`` metres per environment, ``(B,)`` int."""
+    """Number of pairs i < j of positions ``x``, ``y`` ``(B, N)`` closer than ``threshold`` metres, ``(B,)`` int."""
     out = np.zeros(x.shape[0], dtype=np.int64)
     _count_below(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
                  float(threshold), out)
@@ -149,7 +149,8 @@ def _obstacle_counts(x, y, obs, r_contact, r_margin, contacts, margin):  # pragm
 def obstacle_counts(
     x: np.ndarray, y: np.ndarray, obstacles: np.ndarray, r_contact: float, r_margin: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Robot-obstacle pairs closer than ``r_l + r_contact`` and than ``r_l + r_margin``, each ``(B,)`` int."""
+    """Pairs of positions ``x``, ``y`` ``(B, N)`` and ``obstacles`` ``(B, L, 3)`` closer than ``r_l + r_contact``
+    and than ``r_l + r_margin`` (m), each ``(B,)`` int."""
     contacts = np.zeros(x.shape[0], dtype=np.int64)
     margin = np.zeros(x.shape[0], dtype=np.int64)
     _obstacle_counts(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),

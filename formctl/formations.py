@@ -60,7 +60,7 @@ def template(shape: str | Sequence[Sequence[float]], scale: float = 1.0) -> np.n
 
 
 def min_pairwise_distance(points: np.ndarray) -> float:
-    """Smallest distance between two rows of an ``(n, 2)`` array (inf for n < 2), metres."""
+    """Smallest distance between two rows of ``points`` ``(n, 2)`` (inf for n < 2), metres."""
     if len(points) < 2:
         return float("inf")
     d = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
@@ -69,7 +69,9 @@ def min_pairwise_distance(points: np.ndarray) -> float:
 
 
 def validate_template(offsets: np.ndarray, d_min: float, name: str = "template") -> None:
-    """Refuse a template whose robots are closer than ``d_min`` metres.
+    """Refuse a template (``offsets`` ``(n, 2)``, m) whose robots are closer than ``d_min`` metres.
+
+    ``name`` labels the template in the error message.
 
     Raises
     ------

@@ -43,6 +43,8 @@ EPISODE_KEYS = (
 def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     """Write ``path`` through a temporary file in the same folder, renamed into place on success.
 
+    ``mode`` is the file mode of the temporary file (``"wb"`` or ``"w"``).
+
     A crash mid-write leaves the previous file untouched.
     """
     path = Path(path)
@@ -61,7 +63,7 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
-    """Atomically write a text file."""
+    """Atomically write ``text`` to ``path``."""
     with atomic_write(path, "w") as fh:
         fh.write(text)
 
@@ -107,7 +109,7 @@ def save_episode(
 
 
 def load_episode(path: str | Path) -> dict[str, np.ndarray]:
-    """Read an episode file; refuses one that lacks a schema key (named in the error)."""
+    """Read the episode file ``path``; refuses one that lacks a schema key (named in the error)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -120,7 +122,7 @@ def load_episode(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def episode_world(data: dict[str, np.ndarray], horizon: int | None = None) -> World:
-    """A batch-1 `World` rebuilt from an episode file's contents."""
+    """A batch-1 `World` rebuilt from an episode file's contents ``data`` (``horizon`` defaults to K)."""
     group = data["group"].astype(np.int64)
     m = int(group.max()) + 1
     fs = FormationSet(offsets=data["offsets"], group=group, names=tuple(f"formation{i}" for i in range(m)))
@@ -145,7 +147,10 @@ def episode_world(data: dict[str, np.ndarray], horizon: int | None = None) -> Wo
 
 def write_metrics(path: str | Path, episodes: list[dict[str, Any]], extra: dict[str, Any] | None = None,
                   summarize: Callable[[list[dict[str, Any]]], dict[str, Any]] | None = None) -> dict[str, Any]:
-    """Atomically write ``metrics.json`` ``{"episodes": [...], "summary": {...}, **extra}``."""
+    """Atomically write ``path`` (``metrics.json``): ``{"episodes": [...], "summary": {...}, **extra}``.
+
+    ``summarize`` turns the episode list into the summary (default `formctl.metrics.summarize`).
+    """
     from formctl.metrics import summarize as default_summarize
 
     doc = {"episodes": episodes, "summary": (summarize or default_summarize)(episodes)}
@@ -156,7 +161,7 @@ def write_metrics(path: str | Path, episodes: list[dict[str, Any]], extra: dict[
 
 
 def read_metrics(path: str | Path) -> dict[str, Any]:
-    """Read a ``metrics.json``."""
+    """Read the ``metrics.json`` at ``path``."""
     return json.loads(Path(path).read_text())
 
 

@@ -62,7 +62,10 @@ def _group_sum(values: np.ndarray, formations: FormationSet) -> np.ndarray:
 
 
 def kabsch_align(positions: np.ndarray, formations: FormationSet) -> KabschFit:
-    """Fit each formation's template to ``(B, N, 2|3)`` positions in closed form."""
+    """Fit each formation's template to ``positions`` ``(B, N, 2|3)`` (m) in closed form.
+
+    ``formations`` gives the templates and the robot-to-formation ``group``.
+    """
     g = formations.group
     c = centroids(positions, formations)
     qx = positions[..., 0] - c[..., g, 0]
@@ -78,6 +81,9 @@ def kabsch_align(positions: np.ndarray, formations: FormationSet) -> KabschFit:
 
 def formation_error(positions: np.ndarray, formations: FormationSet, fit: KabschFit | None = None) -> np.ndarray:
     """RMS distance of each formation to its Kabsch-aligned template, ``sqrt(e_m)`` of Eq. (4).
+
+    ``positions`` is ``(B, N, 2|3)`` in metres, ``formations`` the templates; ``fit``, when given,
+    is the `KabschFit` of these positions (saves recomputing it).
 
     Returns
     -------

@@ -53,21 +53,21 @@ class RewardWeights:
 
 
 def pair_distances(positions: np.ndarray) -> np.ndarray:
-    """Distances between robot centres, ``(B, N, N)`` metres, from ``(B, N, 2|3)``."""
+    """Distances between robot centres, ``(B, N, N)`` metres, from ``positions`` ``(B, N, 2|3)``."""
     dx = positions[..., :, None, 0] - positions[..., None, :, 0]
     dy = positions[..., :, None, 1] - positions[..., None, :, 1]
     return np.sqrt(dx * dx + dy * dy)
 
 
 def robot_pair_collisions(positions: np.ndarray, d_min: float) -> np.ndarray:
-    """Number of robot pairs i < j closer than ``d_min`` metres, ``(B,)`` int (any leading shape)."""
+    """Number of robot pairs i < j of ``positions`` ``(..., N, 2|3)`` closer than ``d_min`` metres, ``(...)`` int."""
     lead = positions.shape[:-2]
     flat = positions.reshape(-1, *positions.shape[-2:])
     return count_pairs_below(flat[..., 0], flat[..., 1], d_min).reshape(lead)
 
 
 def obstacle_distances(positions: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
-    """Centre distance of every robot to every obstacle centre, ``(B, N, L)`` metres.
+    """Centre distance of every robot of ``positions`` ``(B, N, 2|3)`` to every obstacle centre, ``(B, N, L)`` m.
 
     ``obstacles`` is ``(B, L, 3)`` ``[x, y, r]``.
     """
@@ -77,19 +77,19 @@ def obstacle_distances(positions: np.ndarray, obstacles: np.ndarray) -> np.ndarr
 
 
 def obstacle_contacts(positions: np.ndarray, obstacles: np.ndarray, robot_radius: float) -> np.ndarray:
-    """Robot-obstacle pairs in physical contact (closer than ``r_l + robot_radius``), ``(B,)``."""
+    """Pairs of ``positions`` ``(B, N, 2|3)`` and ``obstacles`` ``(B, L, 3)`` closer than ``r_l + robot_radius``, ``(B,)``."""
     d = obstacle_distances(positions, obstacles)
     return (d < obstacles[..., None, :, 2] + robot_radius).sum((-1, -2))
 
 
 def obstacle_margin_violations(positions: np.ndarray, obstacles: np.ndarray, d_safe: float) -> np.ndarray:
-    """Robot-obstacle pairs closer than ``r_l + d_safe``, ``(B,)``."""
+    """Pairs of ``positions`` ``(B, N, 2|3)`` and ``obstacles`` ``(B, L, 3)`` closer than ``r_l + d_safe``, ``(B,)``."""
     d = obstacle_distances(positions, obstacles)
     return (d < obstacles[..., None, :, 2] + d_safe).sum((-1, -2))
 
 
 def group_separation_violations(positions: np.ndarray, formations: FormationSet, d_group: float) -> np.ndarray:
-    """Formation pairs whose centroids are closer than ``d_group`` metres, ``(B,)``."""
+    """Pairs of ``formations`` whose centroids in ``positions`` ``(B, N, 2|3)`` are closer than ``d_group`` m, ``(B,)``."""
     c = centroids(positions, formations)
     d = pair_distances(c)
     iu = np.triu_indices(formations.n_formations, 1)
@@ -97,12 +97,12 @@ def group_separation_violations(positions: np.ndarray, formations: FormationSet,
 
 
 def goal_distances(positions: np.ndarray, formations: FormationSet, goals: np.ndarray) -> np.ndarray:
-    """Distance of every formation centroid to its goal, ``(B, M)`` metres."""
+    """Distance of every centroid of ``formations`` in ``positions`` ``(B, N, 2|3)`` to ``goals`` ``(B, M, 2)``, ``(B, M)`` m."""
     return np.linalg.norm(centroids(positions, formations) - goals, axis=-1)
 
 
 def at_goal(positions: np.ndarray, formations: FormationSet, goals: np.ndarray, goal_radius: float) -> np.ndarray:
-    """Whether every centroid is within ``goal_radius`` of its goal, ``(B,)`` bool."""
+    """Whether every centroid of ``formations`` in ``positions`` is within ``goal_radius`` of ``goals``, ``(B,)`` bool."""
     return (goal_distances(positions, formations, goals) <= goal_radius).all(-1)
 
 

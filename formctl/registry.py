@@ -67,4 +67,7 @@ def resolve(kind: str, name: str, **options: Any) -> Any:
         raise ConfigError(f"--{kind} {name}: needs {exc.name!r}, which is not installed or not built yet") from None
     except AttributeError:
         raise ConfigError(f"--{kind} {name}: {table[name]} does not exist") from None
-    return factory(**options)
+    try:
+        return factory(**options)
+    except TypeError as exc:  # an option the factory does not take: name it instead of a traceback
+        raise ConfigError(f"--{kind} {name}: {exc}") from None
