@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["separation_velocity", "count_pairs_below", "obstacle_repulsion", "obstacle_counts"]
+__all__ = ["separation_velocity", "count_pairs_below", "obstacle_repulsion", "obstacle_counts", "kabsch_contiguous"]
 
 
 @njit(cache=True)
@@ -157,3 +157,72 @@ def obstacle_counts(
                      np.ascontiguousarray(obstacles, dtype=np.float64), float(r_contact), float(r_margin),
                      contacts, margin)
     return contacts, margin
+
+
+@njit(cache=True)
+def _kabsch(x, y, rx, ry, starts, counts, angle, cx, cy, sx, sy):  # pragma: no cover - compiled
+    nb, n = x.shape
+    nm = starts.shape[0]
+    for b in range(nb):
+        for m in range(nm):
+            s0 = starts[m]
+            s1 = s0 + counts[m]
+            mx = 0.0
+            my = 0.0
+            for i in range(s0, s1):
+                mx += x[b, i]
+                my += y[b, i]
+            mx /= counts[m]
+            my /= counts[m]
+            cr = 0.0
+            dt = 0.0
+            for i in range(s0, s1):
+                qx = x[b, i] - mx
+                qy = y[b, i] - my
+                cr += rx[i] * qy - ry[i] * qx
+                dt += rx[i] * qx + ry[i] * qy
+            a = np.arctan2(cr, dt)
+            ca = np.cos(a)
+            sa = np.sin(a)
+            angle[b, m] = a
+            cx[b, m] = mx
+            cy[b, m] = my
+            for i in range(s0, s1):
+                sx[b, i] = ca * rx[i] - sa * ry[i] + mx
+                sy[b, i] = sa * rx[i] + ca * ry[i] + my
+
+
+def kabsch_contiguous(
+    x: np.ndarray, y: np.ndarray, offsets: np.ndarray, starts: np.ndarray, counts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed-form 2D Kabsch for formations stored contiguously (compiled twin of `formctl.kabsch.kabsch_align`).
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (B, N)
+        Positions, metres.
+    offsets : ndarray, shape (N, 2)
+        Centred template offsets, metres.
+    starts, counts : ndarray of int, shape (M,)
+        First robot and number of robots of each formation.
+
+    Returns
+    -------
+    angle : ndarray, shape (B, M)
+        Optimal rotation, radians.
+    centroid : ndarray, shape (B, M, 2)
+        Metres.
+    slots : ndarray, shape (B, N, 2)
+        Aligned slots, metres.
+    """
+    nb, n = x.shape
+    nm = len(starts)
+    angle = np.empty((nb, nm))
+    cx = np.empty((nb, nm))
+    cy = np.empty((nb, nm))
+    sx = np.empty((nb, n))
+    sy = np.empty((nb, n))
+    _kabsch(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+            np.ascontiguousarray(offsets[:, 0]), np.ascontiguousarray(offsets[:, 1]),
+            np.asarray(starts, dtype=np.int64), np.asarray(counts, dtype=np.int64), angle, cx, cy, sx, sy)
+    return angle, np.stack([cx, cy], axis=-1), np.stack([sx, sy], axis=-1)

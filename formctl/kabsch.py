@@ -12,9 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formctl._kernels import kabsch_contiguous
 from formctl.formations import FormationSet
 
-__all__ = ["KabschFit", "centroids", "kabsch_align", "formation_error", "kabsch_project", "KabschProjection"]
+__all__ = ["KabschFit", "centroids", "kabsch_align", "kabsch_align_numpy", "formation_error", "kabsch_project", "KabschProjection"]
 
 
 def centroids(positions: np.ndarray, formations: FormationSet) -> np.ndarray:
@@ -64,8 +65,19 @@ def _group_sum(values: np.ndarray, formations: FormationSet) -> np.ndarray:
 def kabsch_align(positions: np.ndarray, formations: FormationSet) -> KabschFit:
     """Fit each formation's template to ``positions`` ``(B, N, 2|3)`` (m) in closed form.
 
-    ``formations`` gives the templates and the robot-to-formation ``group``.
+    ``formations`` gives the templates and the robot-to-formation ``group``. Formations stored
+    contiguously (the usual case) use the compiled twin `formctl._kernels.kabsch_contiguous`;
+    `kabsch_align_numpy` is the vectorised reference, and a test keeps the two equal.
     """
+    if formations.starts is not None and positions.ndim == 3:
+        angle, c, slots = kabsch_contiguous(positions[..., 0], positions[..., 1], formations.offsets,
+                                            formations.starts, formations.counts.astype(np.int64))
+        return KabschFit(angle=angle, centroid=c, slots=slots)
+    return kabsch_align_numpy(positions, formations)
+
+
+def kabsch_align_numpy(positions: np.ndarray, formations: FormationSet) -> KabschFit:
+    """The numpy reference of `kabsch_align` for ``positions`` ``(..., N, 2|3)`` and any ``formations``."""
     g = formations.group
     c = centroids(positions, formations)
     qx = positions[..., 0] - c[..., g, 0]

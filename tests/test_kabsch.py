@@ -3,7 +3,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from formctl.formations import FormationSet, template
-from formctl.kabsch import formation_error, kabsch_align, kabsch_project
+from formctl.kabsch import formation_error, kabsch_align, kabsch_align_numpy, kabsch_project
 
 
 def _set():
@@ -71,3 +71,19 @@ def test_error_is_rms_metres():
     # pull both robots 0.5 m outward along the axis: RMS = 0.5
     pos = np.array([[[-1.5, 0.0], [1.5, 0.0]]])
     np.testing.assert_allclose(formation_error(pos, fs), [[0.5]])
+
+
+@given(seeds)
+def test_compiled_and_numpy_paths_agree(seed):
+    rng = np.random.default_rng(seed)
+    fs = _set()
+    pos = rng.normal(scale=4.0, size=(5, fs.n_robots, 3))
+    a, b = kabsch_align(pos, fs), kabsch_align_numpy(pos, fs)
+    np.testing.assert_allclose(a.slots, b.slots, atol=1e-12)
+    np.testing.assert_allclose(a.centroid, b.centroid, atol=1e-12)
+    np.testing.assert_allclose(np.cos(a.angle - b.angle), 1.0, atol=1e-12)
+    # a non-contiguous formation set takes the numpy path and gives the same slots
+    perm = rng.permutation(fs.n_robots)
+    shuffled = FormationSet(offsets=fs.offsets[perm], group=fs.group[perm], names=fs.names)
+    assert shuffled.starts is None
+    np.testing.assert_allclose(kabsch_align(pos[:, perm], shuffled).slots, a.slots[:, perm], atol=1e-12)
