@@ -1,4 +1,4 @@
-"""Trajectory figures from saved episodes (never by re-running)."""
+"""Figures from saved results (episodes, tables, training logs), never by re-running."""
 
 from __future__ import annotations
 
@@ -13,7 +13,15 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Polygon  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
-__all__ = ["plot_trajectories", "formation_outline"]
+__all__ = [
+    "plot_trajectories",
+    "formation_outline",
+    "read_jsonl",
+    "plot_learning_curves",
+    "animate_episode",
+    "plot_ablation_bars",
+    "plot_deviation_sweep",
+]
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
@@ -78,3 +86,204 @@ def plot_trajectories(
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+# --------------------------------------------------------------------------- learning curves, animation, bars
+
+
+def read_jsonl(path: str | Path) -> list[dict]:
+    """Rows of a ``.jsonl`` file (blank lines skipped); a malformed line raises naming its number."""
+    import json
+
+    from formctl.errors import ConfigError
+
+    rows = []
+    for i, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"{path}:{i}: not JSON ({exc.msg})") from None
+    return rows
+
+
+def _smooth(y: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average (shorter at the start)."""
+    c = np.cumsum(np.insert(np.asarray(y, float), 0, 0.0))
+    idx = np.arange(1, len(y) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def plot_learning_curves(runs: Mapping[str, str | Path], path: str | Path, *, window: int = 20) -> Path:
+    """The paper's Fig. 1 from training logs: (a) average reward, (b) success rate, against env steps.
+
+    Parameters
+    ----------
+    runs : mapping of label -> folder
+        Each folder holds ``log.jsonl`` (one line per training episode) and optionally
+        ``eval.jsonl`` (one line per evaluation); see the RL training-log contract.
+    path : path
+        PNG to write.
+    window : int
+        Moving-average window over training episodes.
+
+    Returns
+    -------
+    Path
+    """
+    fig, (ax_r, ax_s) = plt.subplots(1, 2, figsize=(12, 4.5), dpi=110)
+    for i, (label, folder) in enumerate(runs.items()):
+        col = COLORS[i % len(COLORS)]
+        log = read_jsonl(Path(folder) / "log.jsonl")
+        steps = np.array([r["env_steps"] for r in log], float)
+        reward = np.array([r["reward"] for r in log], float)
+        succ = np.array([float(r["success"]) for r in log])
+        ax_r.plot(steps, reward, color=col, alpha=0.15, lw=0.8)
+        ax_r.plot(steps, _smooth(reward, window), color=col, lw=1.8, label=label)
+        ev_path = Path(folder) / "eval.jsonl"
+        if ev_path.exists() and ev_path.stat().st_size:
+            ev = read_jsonl(ev_path)
+            ax_s.plot([r["env_steps"] for r in ev], [100 * r["success_rate"] for r in ev], "o-", color=col,
+                      label=f"{label} (eval)")
+        ax_s.plot(steps, 100 * _smooth(succ, window), color=col, lw=1.2, ls="--", alpha=0.8, label=f"{label} (train)")
+    ax_r.set_xlabel("environment steps")
+    ax_r.set_ylabel(f"episode reward ({window}-episode mean)")
+    ax_r.set_title("(a) average reward")
+    ax_s.set_xlabel("environment steps")
+    ax_s.set_ylabel("success rate [%]")
+    ax_s.set_ylim(-3, 103)
+    ax_s.set_title("(b) success rate")
+    for ax in (ax_r, ax_s):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _save(fig: plt.Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def animate_episode(episode: Mapping[str, np.ndarray], path: str | Path, *, fps: int = 10, stride: int = 2,
+                    trail: int = 40) -> Path:
+    """A GIF of an episode (the `.npz` contents) with matplotlib's PillowWriter.
+
+    Every ``stride``-th recorded step is a frame; each robot shows a ``trail``-step tail and each
+    formation its outline. Returns the GIF written.
+    """
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    poses, group = episode["poses"], episode["group"]
+    dt = float(episode["dt"])
+    xmin, xmax, ymin, ymax = episode["workspace"]
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
+    ax.set_xlim(xmin, xmax)
+    ax.set_ylim(ymin, ymax)
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    for x, y, r in episode["obstacles"]:
+        ax.add_patch(Circle((x, y), r, color="0.35"))
+        ax.add_patch(Circle((x, y), r + float(episode["d_safe"]), fill=False, ls="--", color="0.5"))
+    m_count = int(group.max()) + 1
+    members = [np.flatnonzero(group == m) for m in range(m_count)]
+    outlines, dots, tails = [], [], []
+    for m in range(m_count):
+        col = COLORS[m % len(COLORS)]
+        gx, gy = episode["goals"][m]
+        ax.add_patch(Circle((gx, gy), float(episode["goal_radius"]), fill=False, color=col, lw=2))
+        poly = Polygon(np.zeros((3, 2)), closed=True, fill=False, color=col, lw=1.5)
+        ax.add_patch(poly)
+        outlines.append(poly)
+        (d,) = ax.plot([], [], "o", color=col, ms=4)
+        dots.append(d)
+        tails.append([ax.plot([], [], color=col, lw=0.8, alpha=0.6)[0] for _ in members[m]])
+    title = ax.set_title("")
+    frames = list(range(0, len(poses), max(1, stride)))
+    if frames[-1] != len(poses) - 1:
+        frames.append(len(poses) - 1)
+
+    def draw(k: int) -> list:
+        lo = max(0, k - trail)
+        for m, idx in enumerate(members):
+            outlines[m].set_xy(formation_outline(poses[k, idx, :2]))
+            dots[m].set_data(poses[k, idx, 0], poses[k, idx, 1])
+            for line, i in zip(tails[m], idx):
+                line.set_data(poses[lo : k + 1, i, 0], poses[lo : k + 1, i, 1])
+        title.set_text(f"t = {k * dt:5.1f} s")
+        return [*outlines, *dots, title]
+
+    anim = FuncAnimation(fig, draw, frames=frames, blit=False)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    anim.save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return path
+
+
+def plot_ablation_bars(rows, path: str | Path, keys: tuple[str, ...] = ("success", "formation_error", "collisions",
+                                                                       "safety_violations")) -> Path:
+    """Bar charts of an ablation table (`formctl.analysis.tables.Row` list): mean with 95 % CI whiskers.
+
+    One panel per figure in ``keys``; bars grouped by configuration, coloured by condition;
+    skipped rows are left out. Returns the PNG written.
+    """
+    from formctl.analysis.tables import FIGURES
+
+    titles = {k: (t, sc) for k, t, sc, _ in FIGURES}
+    live = [r for r in rows if not r.skipped and r.episodes]
+    names = list(dict.fromkeys(r.name for r in live))
+    conds = list(dict.fromkeys(r.condition for r in live))
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 4.2), dpi=110, squeeze=False)
+    width = 0.8 / max(len(conds), 1)
+    for ax, key in zip(axes[0], keys):
+        title, scale = titles[key]
+        for j, cond in enumerate(conds):
+            xs, ms, lo, hi = [], [], [], []
+            for i, name in enumerate(names):
+                r = next((r for r in live if r.name == name and r.condition == cond), None)
+                if r is None:
+                    continue
+                s = r.stats()[key]
+                if s.n == 0:
+                    continue
+                xs.append(i + (j - (len(conds) - 1) / 2) * width)
+                ms.append(s.mean * scale)
+                lo.append(max(s.mean - (s.lo if np.isfinite(s.lo) else s.mean), 0.0) * scale)
+                hi.append(max((s.hi if np.isfinite(s.hi) else s.mean) - s.mean, 0.0) * scale)
+            ax.bar(xs, ms, width, yerr=[lo, hi], capsize=3, color=COLORS[j % len(COLORS)], label=cond)
+        ax.set_xticks(range(len(names)))
+        ax.set_xticklabels(names, rotation=40, ha="right", fontsize=8)
+        ax.set_title(title)
+        ax.grid(axis="y", alpha=0.3)
+        if key in ("formation_error", "collisions", "safety_violations") and live:
+            ax.set_yscale("symlog", linthresh=0.01 if key == "formation_error" else 1.0)
+    axes[0][0].legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_deviation_sweep(rows_by_gate: Mapping[str, list[dict]], path: str | Path) -> Path:
+    """Deviation from the guidance loop against the residual bound (saved `DeviationSweep.rows`).
+
+    ``rows_by_gate`` maps a label (e.g. ``min-rule``, ``none``) to its rows. Left: worst and
+    mean largest position deviation; right: worst and mean formation-error growth.
+    """
+    fig, (ax_d, ax_f) = plt.subplots(1, 2, figsize=(11, 4.2), dpi=110)
+    for i, (label, rows) in enumerate(rows_by_gate.items()):
+        col = COLORS[i % len(COLORS)]
+        b = [r["beta"] for r in rows]
+        ax_d.plot(b, [r["max_dev_worst"] for r in rows], "o-", color=col, label=f"gate {label}: worst")
+        ax_d.plot(b, [r["max_dev_mean"] for r in rows], "s--", color=col, label=f"gate {label}: mean")
+        ax_f.plot(b, [1000 * r["form_growth_worst"] for r in rows], "o-", color=col, label=f"gate {label}: worst")
+        ax_f.plot(b, [1000 * r["form_growth_mean"] for r in rows], "s--", color=col, label=f"gate {label}: mean")
+    ax_d.set_ylabel("largest robot deviation from the guidance loop [m]")
+    ax_f.set_ylabel("formation-error growth [mm]")
+    for ax in (ax_d, ax_f):
+        ax.set_xlabel("residual bound beta (fraction of v_max, omega_max)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)

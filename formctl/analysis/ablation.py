@@ -1,0 +1,222 @@
+"""The ablation study as data: Table VI configurations plus the safety filter, nominal and disturbed.
+
+Each configuration is a `PipelineSpec` derived from one base spec. A configuration whose
+stage is not available (not built yet, or an optional dependency missing) is kept as a
+skipped row with the reason, so tables gain rows as stages land. Episodes are run through
+`formctl.commands.common.evaluate` into ``out/<configuration>/<condition>/seed_<s>/`` and a
+finished folder with the same settings is reused, so an interrupted study resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from formctl.analysis.tables import Row, Verdict, compare
+from formctl.builder import PipelineSpec, build_pipeline
+from formctl.errors import CheckpointError, ConfigError
+from formctl.io import read_metrics
+
+__all__ = ["ablation_configs", "run_rows", "ablation_verdicts", "CONDITIONS"]
+
+CONDITIONS = ("nominal", "disturbed")
+
+
+def ablation_configs(base: PipelineSpec, *, versus: str | None = None) -> list[tuple[str, PipelineSpec]]:
+    """The configurations of the study, derived from ``base`` (which must name a controller).
+
+    ``full`` is ``base``; ``no-projection``, ``no-gate`` (lambda = 1), ``guidance-only`` switch one
+    stage off (Table VI); ``filter-central`` / ``filter-decentral`` put the CBF-QP filter on and
+    ``filter-none`` off; ``full-<versus>`` is ``base`` with the other controller (TD3 vs DDPG).
+    """
+    if base.controller is None:
+        raise ConfigError("--controller: the ablation needs a residual corrector (e.g. residual-td3 or random)")
+    out = [
+        ("full", base),
+        ("no-projection", replace(base, projection="off")),
+        ("no-gate", replace(base, gate="none")),
+        ("guidance-only", replace(base, controller=None)),
+    ]
+    for mode in ("none", "central", "decentral"):
+        if mode != base.filter:
+            out.append((f"filter-{mode}", replace(base, filter=mode)))
+    if versus is not None and versus != base.controller:
+        out.append((f"full-{versus}", replace(base, controller=versus)))
+    return out
+
+
+def _finished(folder: Path, config: Any) -> list[dict[str, Any]] | None:
+    mpath = folder / "metrics.json"
+    if not mpath.exists():
+        return None
+    doc = read_metrics(mpath)
+    if doc.get("complete", True) and doc.get("config") == json.loads(json.dumps(config)):
+        return doc["episodes"]
+    return None
+
+
+def run_rows(
+    configs: Sequence[tuple[str, PipelineSpec]],
+    scenario: str,
+    episodes: int,
+    seeds: Sequence[int],
+    out: Path,
+    *,
+    conditions: Sequence[str] = CONDITIONS,
+    batch: int = 50,
+    overwrite: bool = False,
+    horizon: int | None = None,
+    log: Callable[[str], None] = print,
+) -> list[Row]:
+    """Run every configuration under every condition; ``episodes`` per seed block.
+
+    Parameters
+    ----------
+    configs : sequence of (name, PipelineSpec)
+    scenario : str
+        ``random`` (a random scenario per episode) or a TOML path / preset.
+    episodes : int
+        Episodes per seed block; seed block ``s`` runs episode seeds ``s, s+1, ...``.
+    seeds : sequence of int
+    out : Path
+    conditions : sequence of str
+        ``nominal`` and/or ``disturbed`` (the paper's Gaussian disturbance).
+    batch, overwrite, horizon
+        As in `evaluate`.
+    log : callable
+
+    Returns
+    -------
+    list of Row
+    """
+    from formctl.commands.common import evaluate, scenario_configs
+
+    rows: list[Row] = []
+    for cond in conditions:
+        if cond not in CONDITIONS:
+            raise ConfigError(f"condition: choose from {', '.join(CONDITIONS)}, got {cond!r}")
+        for name, spec0 in configs:
+            spec = replace(spec0, noise=cond == "disturbed")
+            row = Row(name=name, condition=cond, spec=spec.as_dict())
+            t0 = time.perf_counter()
+            try:
+                build_pipeline(spec)
+            except (ConfigError, CheckpointError, FileNotFoundError) as exc:  # a stage not built or shipped yet
+                row.skipped = str(exc)
+                log(f"skip {row.label}: {exc}")
+                rows.append(row)
+                continue
+            for s in seeds:
+                folder = out / name / cond / f"seed_{s}"
+                config = {"scenario": scenario, "pipeline": spec.as_dict(), "seed": int(s), "episodes": episodes,
+                          "horizon": horizon}
+                eps = None if overwrite else _finished(folder, config)
+                if eps is None:
+                    pipeline = build_pipeline(spec)  # fresh stages per block: seeded correctors restart
+                    cfgs = scenario_configs(scenario, episodes, int(s))
+                    ep_seeds = [int(s) + i for i in range(episodes)]
+                    doc = evaluate(cfgs, pipeline, ep_seeds, folder, batch=batch, meta={"config": config},
+                                   overwrite=True if overwrite else _stale(folder, config), progress=False,
+                                   horizon=horizon)
+                    eps = doc["episodes"]
+                row.episodes.extend({**e, "file": f"{name}/{cond}/seed_{s}/{e['file']}"} for e in eps)
+            row.wall_time = time.perf_counter() - t0
+            log(f"{row.label}: {len(row.episodes)} episodes in {row.wall_time:.1f} s")
+            rows.append(row)
+    return rows
+
+
+def _stale(folder: Path, config: Any) -> bool:
+    """A folder holding a finished run with other settings is replaced (it belongs to this study)."""
+    mpath = folder / "metrics.json"
+    if not mpath.exists():
+        return False
+    doc = read_metrics(mpath)
+    return doc.get("complete", True) or doc.get("config") != json.loads(json.dumps(config))
+
+
+def _find(rows: Sequence[Row], name: str, cond: str = "nominal") -> Row | None:
+    for r in rows:
+        if r.name == name and r.condition == cond and not r.skipped and r.episodes:
+            return r
+    return None
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f} %"
+
+
+def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: float = 0.05) -> list[Verdict]:
+    """Verdicts on the paper's claims from ``condition`` rows (two-sided tests at level ``alpha``)."""
+    full = _find(rows, "full", condition)
+    out: list[Verdict] = []
+
+    def skipped(claim: str, *need: str) -> Verdict:
+        return Verdict(claim, "skipped", f"needs rows: {', '.join(need)}")
+
+    claim = "Kabsch projection is critical (removing it multiplies formation error and collisions)"
+    nop = _find(rows, "no-projection", condition)
+    if full and nop:
+        fa, fb, p = compare(nop, full, "formation_error")
+        ca_, cb, pc = compare(nop, full, "collisions")
+        ok = fa >= 2 * fb and p < alpha
+        out.append(Verdict(claim, "supported" if ok else "not supported",
+                           f"form. err {fa:.4f} vs {fb:.4f} m (x{fa / max(fb, 1e-12):.1f}, p={p:.2g}); "
+                           f"collisions/ep {ca_:.1f} vs {cb:.1f} (p={pc:.2g})", p))
+    else:
+        out.append(skipped(claim, "full", "no-projection"))
+
+    claim = "Adaptive gate is essential (lambda = 1 lowers success)"
+    nog = _find(rows, "no-gate", condition)
+    if full and nog:
+        sa, sb, p = compare(nog, full, "success")
+        ok = sa < sb and p < alpha
+        out.append(Verdict(claim, "supported" if ok else "not supported",
+                           f"success {_pct(sa)} (lambda = 1) vs {_pct(sb)} (gated), Fisher p={p:.2g}", p))
+    else:
+        out.append(skipped(claim, "full", "no-gate"))
+
+    claim = "Guidance alone is insufficient (the residual raises success)"
+    go = _find(rows, "guidance-only", condition)
+    if full and go:
+        sa, sb, p = compare(go, full, "success")
+        ok = sa < sb and p < alpha
+        out.append(Verdict(claim, "supported" if ok else "not supported",
+                           f"success {_pct(sa)} (guidance only) vs {_pct(sb)} (full), Fisher p={p:.2g}", p))
+    else:
+        out.append(skipped(claim, "full", "guidance-only"))
+
+    claim = "TD3 outperforms DDPG (higher success rate)"
+    td3 = ddpg = None
+    for r in rows:
+        if r.condition != condition or r.skipped or not r.episodes:
+            continue
+        if r.spec.get("controller") == "residual-td3" and r.name in ("full", "full-residual-td3"):
+            td3 = r
+        if r.spec.get("controller") == "residual-ddpg" and r.name in ("full", "full-residual-ddpg"):
+            ddpg = r
+    if td3 and ddpg:
+        sa, sb, p = compare(td3, ddpg, "success")
+        ra, rb, pr = compare(td3, ddpg, "reward")
+        ok = sa > sb and p < alpha
+        out.append(Verdict(claim, "supported" if ok else "not supported",
+                           f"success {_pct(sa)} (TD3) vs {_pct(sb)} (DDPG), Fisher p={p:.2g}; "
+                           f"reward {ra:.0f} vs {rb:.0f} (p={pr:.2g})", p))
+    else:
+        out.append(skipped(claim, "full with residual-td3", "full with residual-ddpg"))
+
+    claim = "(formctl) The CBF-QP safety filter lowers safety violations"
+    on = _find(rows, "filter-central", condition) or (full if full and full.spec.get("filter") == "central" else None)
+    off = _find(rows, "filter-none", condition) or (full if full and full.spec.get("filter") == "none" else None)
+    if on and off and on is not off:
+        va, vb, p = compare(on, off, "safety_violations")
+        ok = va < vb and p < alpha
+        out.append(Verdict(claim, "supported" if ok else "not supported",
+                           f"violations/ep {va:.2f} (central filter) vs {vb:.2f} (none), p={p:.2g}", p))
+    else:
+        out.append(skipped(claim, "filter-central", "filter-none"))
+    return out
