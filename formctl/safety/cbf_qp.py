@@ -1,0 +1,414 @@
+"""The CBF-QP safety filter, centralised and decentralised.
+
+Each control step, for every environment, the filter solves
+
+    min_v  1/2 ||v - v_prop||^2   s.t.   A v >= b  (barrier rows, `formctl.safety.barriers`),
+                                         -v_max <= v <= v_max
+
+and returns ``(v, clip(omega_prop))``. The rows are exact discrete-time CBF conditions for the
+Euler unicycle and involve only the forward speeds, so the 2N-variable problem over
+``(v, omega)`` separates exactly: ``omega`` is only clipped, and the QP has N variables.
+
+Order of attempts, per environment (never the unfiltered proposal):
+
+1. *pass-through*: the clipped proposal already meets every row, so it is the optimum;
+2. *hard QP* through the chosen qpsolvers backend (rows that hold for every ``v`` in the
+   box are dropped first: exactly redundant), warm-started from the last step where the
+   backend uses it, and re-checked here to 1e-6 independently of the backend;
+3. *slack-relaxed QP*: rows that hold at the current state stay hard, rows already violated
+   (after a disturbance) get one shared slack with penalty ``slack_penalty``; ``v = 0``
+   is feasible for it, so it always has a solution; accepted if, re-checked, its worst
+   violation is no larger than braking's;
+4. *braking*: ``v = 0`` (heading rate kept), which leaves every position, hence every
+   barrier, unchanged in the nominal plant.
+
+The decentralised filter gives every robot its own one-variable problem over the rows it
+senses (`formctl.safety.barriers.decentral_rows`); a one-dimensional QP is a projection on an
+interval, solved exactly and vectorised over all robots and environments (``solver="exact"``,
+the default), or through a qpsolvers backend as one separable QP per environment.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from formctl.dynamics import OMEGA, THETA, V, check_finite, wrap_angle
+from formctl.errors import ConfigError, StateError
+from formctl.pipeline import FilterResult
+from formctl.safety.barriers import (
+    BarrierParams,
+    BarrierRows,
+    central_rows,
+    decentral_rows,
+    group_barrier,
+    obstacle_barrier,
+    pair_barrier,
+    workspace_barrier,
+)
+from formctl.safety.solvers import check_solver, solve_qp
+from formctl.scenario import World
+
+__all__ = [
+    "CentralCbfFilter",
+    "DecentralCbfFilter",
+    "make_central_filter",
+    "make_decentral_filter",
+    "row_violation",
+    "steer_blocked",
+]
+
+#: Row check tolerance, metres (rows are in metres of next-step barrier).
+TOL = 1e-6
+
+
+def row_violation(A: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Shortfall ``max(0, b - A v)`` of every row, metres.
+
+    ``A (..., R, N)``, ``b (..., R)``, ``v (..., N)``; masked rows (``b = -inf``) give 0.
+    """
+    return np.maximum(b - np.einsum("...rn,...n->...r", A, v), 0.0)
+
+
+def _check_inputs(poses: np.ndarray, controls: np.ndarray, world: World) -> None:
+    n = world.n_robots
+    if poses.ndim != 3 or poses.shape[1:] != (n, 3):
+        raise StateError(f"filter: poses must have shape (B, {n}, 3), got {poses.shape}")
+    if controls.shape != poses.shape[:2] + (2,):
+        raise StateError(f"filter: controls must have shape {poses.shape[:2] + (2,)}, got {controls.shape}")
+    if poses.shape[0] != world.batch:
+        raise StateError(f"filter: {poses.shape[0]} environments in poses, world has {world.batch}")
+    check_finite(poses, "filter: pose")
+    check_finite(controls, "filter: proposed control")
+
+
+def _box_needed(A: np.ndarray, b: np.ndarray, v_max: float) -> np.ndarray:
+    """Rows not implied by the box ``|v| <= v_max`` (``min_box A v = -v_max sum |A| < b``)."""
+    return -v_max * np.abs(A).sum(-1) < b
+
+
+def _split(rows_h: np.ndarray) -> np.ndarray:
+    """Rows already violated at the current state (they may take slack)."""
+    return rows_h < 0.0
+
+
+@dataclass
+class CentralCbfFilter:
+    """One QP over all robots of an environment (a `SafetyFilter`).
+
+    Parameters
+    ----------
+    solver : str
+        Installed qpsolvers backend.
+    params : BarrierParams
+    slack_penalty : float
+        Weight of the squared slack in the relaxed problem (dimensionless per m^2).
+    steer : bool
+        Turn robots the filter has slowed along the blocking barrier (`steer_blocked`);
+        ``False`` gives the plain minimally invasive filter (heading rate only clipped).
+    """
+
+    solver: str
+    params: BarrierParams = field(default_factory=BarrierParams)
+    slack_penalty: float = 1e6
+    steer: bool = True
+    name: str = "central"
+    _warm: np.ndarray | None = field(default=None, init=False, repr=False)
+
+    def filter(self, poses: np.ndarray, controls: np.ndarray, world: World) -> FilterResult:
+        """Certify ``controls (B, N, 2)`` at ``poses (B, N, 3)``; see the module docstring."""
+        t0 = time.perf_counter()
+        _check_inputs(poses, controls, world)
+        rows = central_rows(poses, world, self.params)
+        return self._filter_rows(rows, poses, controls, world, t0)
+
+    def _filter_rows(
+        self, rows: BarrierRows, poses: np.ndarray, controls: np.ndarray, world: World, t0: float
+    ) -> FilterResult:
+        A, b = rows.A, rows.b
+        bsz, n = controls.shape[:2]
+        vmax = world.v_max
+        v = np.clip(controls[..., V], -vmax, vmax)
+        out = v.copy()
+        needed = _box_needed(A, b, vmax)
+        solved = (row_violation(A, b, v) <= 0.0).all(-1)
+        if self._warm is None or self._warm.shape != v.shape:
+            self._warm = np.zeros_like(v)
+        eye = np.eye(n)
+        lb, ub = np.full(n, -vmax), np.full(n, vmax)
+        for e in np.flatnonzero(~solved):
+            keep = needed[e]
+            Ae, be = A[e, keep], b[e, keep]
+            res = solve_qp(self.solver, eye, -v[e], -Ae, -be, lb, ub, initvals=self._warm[e])
+            if res.found:
+                x = np.clip(res.x, -vmax, vmax)
+                if (row_violation(A[e], b[e], x) <= TOL).all():
+                    out[e], solved[e] = x, True
+                    continue
+            out[e] = self._relaxed(A[e], b[e], rows.h[e], v[e], vmax)
+        self._warm = out.copy()
+        viol = row_violation(A, b, out)
+        active = ((np.abs(np.einsum("brn,bn->br", A, out) - b) <= TOL) & needed).sum(-1)
+        u = np.empty_like(controls, dtype=float)
+        u[..., V] = out
+        u[..., OMEGA] = np.clip(controls[..., OMEGA], -world.omega_max, world.omega_max)
+        if self.steer:
+            u[..., OMEGA] = steer_blocked(poses, v, out, u[..., OMEGA], world, self.params)
+        return FilterResult(
+            controls=u,
+            solved=solved,
+            fallback=~solved,
+            slack=np.where(solved, 0.0, viol.sum(-1)),
+            active=active,
+            solve_time=time.perf_counter() - t0,
+        )
+
+    def _relaxed(self, A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, vmax: float) -> np.ndarray:
+        """Slack-relaxed solve for one environment, else braking; returns ``v (N,)``."""
+        n = len(v)
+        soft = _split(h)
+        hard = ~soft & _box_needed(A, b, vmax)
+        brake = np.zeros(n)
+        worst_brake = row_violation(A, b, brake).max(initial=0.0)
+        if soft.any():
+            k = int(soft.sum())
+            G = np.vstack([np.hstack([-A[hard], np.zeros((int(hard.sum()), 1))]),
+                           np.hstack([-A[soft], -np.ones((k, 1))])])
+            hv = np.concatenate([-b[hard], -b[soft]])
+            P = np.diag(np.r_[np.ones(n), self.slack_penalty])
+            q = np.r_[-v, 0.0]
+            smax = max(float(b[soft].max()), 0.0) + 1.0
+            res = solve_qp(self.solver, P, q, G, hv, np.r_[np.full(n, -vmax), 0.0], np.r_[np.full(n, vmax), smax])
+            if res.found:
+                x = np.clip(res.x[:n], -vmax, vmax)
+                viol = row_violation(A, b, x)
+                if (viol[hard] <= TOL).all() and viol.max(initial=0.0) <= worst_brake + TOL:
+                    return x
+        return brake
+
+
+@dataclass
+class DecentralCbfFilter:
+    """Every robot filters its own speed from what it senses (a `SafetyFilter`).
+
+    Parameters
+    ----------
+    solver : str
+        ``"exact"`` (closed-form interval projection, vectorised) or an installed qpsolvers
+        backend (one separable QP per environment, for comparison).
+    params : BarrierParams
+    sensing_radius : float
+        Robots and obstacle surfaces within this distance are sensed, metres. It must exceed
+        ``d_min + buffer + 2 dt v_max / gamma`` (and ``d_safe + buffer + dt v_max / gamma``) for
+        the joint guarantee: rows beyond it can never bind (checked per call).
+    steer : bool
+        As for `CentralCbfFilter`.
+    """
+
+    solver: str = "exact"
+    params: BarrierParams = field(default_factory=BarrierParams)
+    sensing_radius: float = 2.0
+    steer: bool = True
+    name: str = "decentral"
+
+    def reach(self, world: World) -> float:
+        """Smallest sensing radius that keeps the guarantee in ``world``, metres."""
+        move = world.dt * world.v_max / self.params.gamma
+        return max(world.d_min + self.params.buffer + 2.0 * move, world.d_safe + self.params.buffer + move)
+
+    def filter(self, poses: np.ndarray, controls: np.ndarray, world: World) -> FilterResult:
+        """Certify ``controls (B, N, 2)`` at ``poses (B, N, 3)`` robot by robot."""
+        t0 = time.perf_counter()
+        _check_inputs(poses, controls, world)
+        if self.sensing_radius < self.reach(world):
+            raise ConfigError(
+                f"sensing_radius: {self.sensing_radius} m is below {self.reach(world):.3f} m, the distance within "
+                f"which a neighbour can violate a barrier in one step; the decentral guarantee would not hold"
+            )
+        rows = decentral_rows(poses, world, self.params, self.sensing_radius)
+        A, b = rows.A, rows.b  # (B, N, R)
+        vmax = world.v_max
+        v = np.clip(controls[..., V], -vmax, vmax)
+        lo, hi, zero_bad = _interval(A, b, vmax)
+        feasible = (lo <= hi + TOL) & ~zero_bad
+        out = np.clip(v, lo, np.maximum(lo, hi))
+        if self.solver != "exact":
+            out, failed = self._qp(A, b, v, feasible, out, vmax)
+            feasible &= ~failed
+        bad = ~feasible | ((b - A * out[..., None]) > TOL).any(-1)
+        if bad.any():
+            out[bad] = _relaxed_1d(A[bad], b[bad], rows.h[bad], v[bad], vmax)
+        viol = (b - A * out[..., None]).clip(min=0.0)
+        active = ((np.abs(A * out[..., None] - b) <= TOL) & (A != 0)).sum((-1, -2))
+        solved = ~bad.any(-1)
+        u = np.empty_like(controls, dtype=float)
+        u[..., V] = out
+        u[..., OMEGA] = np.clip(controls[..., OMEGA], -world.omega_max, world.omega_max)
+        if self.steer:
+            u[..., OMEGA] = steer_blocked(poses, v, out, u[..., OMEGA], world, self.params)
+        return FilterResult(
+            controls=u,
+            solved=solved,
+            fallback=~solved,
+            slack=np.where(solved, 0.0, viol.sum((-1, -2))),
+            active=active,
+            solve_time=time.perf_counter() - t0,
+        )
+
+    def _qp(self, A: np.ndarray, b: np.ndarray, v: np.ndarray, feasible: np.ndarray, out: np.ndarray,
+            vmax: float) -> tuple[np.ndarray, np.ndarray]:
+        """The same per-robot problems as one separable QP per environment through ``self.solver``.
+
+        Returns the speeds ``(B, N)`` and where the backend failed ``(B, N)`` (those robots fall back).
+        """
+        n = A.shape[1]
+        out, failed = out.copy(), np.zeros(out.shape, dtype=bool)
+        lb, ub = np.full(n, -vmax), np.full(n, vmax)
+        eye = np.eye(n)
+        passes = ((b - A * v[..., None]) <= 0.0).all((-1, -2))
+        for e in np.flatnonzero(feasible.all(-1) & ~passes):
+            i, k = np.nonzero(np.isfinite(b[e]) & (A[e] != 0))
+            G = np.zeros((len(i), n))
+            G[np.arange(len(i)), i] = -A[e, i, k]
+            res = solve_qp(self.solver, eye, -v[e], G, -b[e, i, k], lb, ub)
+            if res.found:
+                out[e] = np.clip(res.x, -vmax, vmax)
+            else:
+                failed[e] = True
+        out[passes] = v[passes]
+        return out, failed
+
+
+def steer_blocked(
+    poses: np.ndarray, v_prop: np.ndarray, v_out: np.ndarray, omega: np.ndarray, world: World, params: BarrierParams
+) -> np.ndarray:
+    """Heading rates ``(B, N)`` that turn robots the filter has slowed along the blocking barrier.
+
+    The rows bound only the speeds, so any heading rate keeps the step certified; a robot whose
+    speed the filter cut by more than 5 % of ``v_max`` is turned, within ``omega_max``, to the
+    tangent of the barrier with the smallest value among those opposing its motion (the tangent
+    closer to its motion, preferring its right-hand side in a tie, so that two robots or
+    formations meeting head-on pass each other instead of waiting forever). Other robots keep
+    ``omega (B, N)``.
+    """
+    blocked = np.abs(v_out) < np.abs(v_prop) - 0.05 * world.v_max
+    if not blocked.any():
+        return omega
+    fs = world.formations
+    hp, gp = pair_barrier(poses, world.d_min + params.buffer)
+    ho, go = obstacle_barrier(poses, world.obstacles, world.d_safe + params.buffer)
+    hg, gg = group_barrier(poses, fs, world.d_group + params.buffer)
+    parts_h, parts_g = [hp, ho, hg[:, fs.group]], [gp, go, gg[:, fs.group]]
+    if params.workspace:
+        hw, gw = workspace_barrier(poses, world.workspace, world.robot_radius)
+        parts_h.append(hw)
+        parts_g.append(np.broadcast_to(gw, hw.shape + (2,)))
+    H = np.concatenate(parts_h, axis=-1)  # (B, N, K)
+    G = np.concatenate(parts_g, axis=-2)  # (B, N, K, 2)
+    th = poses[..., THETA]
+    sign = np.where(v_prop < 0.0, -1.0, 1.0)
+    d = np.stack([np.cos(th), np.sin(th)], axis=-1) * sign[..., None]  # motion direction
+    opposing = np.isfinite(H) & ((G * d[:, :, None, :]).sum(-1) < 0.0)
+    k = np.where(opposing, H, np.inf).argmin(-1)
+    g = np.take_along_axis(G, k[..., None, None], axis=-2)[..., 0, :]  # (B, N, 2)
+    right = np.stack([-g[..., 1], g[..., 0]], axis=-1)  # clockwise of the inward normal -g
+    score = (right * d).sum(-1)
+    t = np.where((score >= -0.2)[..., None], right, -right) * sign[..., None]  # heading to hold
+    phi = np.arctan2(t[..., 1], t[..., 0])
+    turn = np.clip(wrap_angle(phi - th) / world.dt, -world.omega_max, world.omega_max)
+    return np.where(blocked & opposing.any(-1), turn, omega)
+
+
+def _interval(A: np.ndarray, b: np.ndarray, vmax: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Feasible interval ``[lo, hi]`` of ``a_k v >= b_k`` within ``|v| <= vmax`` per robot.
+
+    Also returns whether a row with ``a_k = 0`` and ``b_k > 0`` makes the robot infeasible.
+    ``A, b`` are ``(..., R)``; outputs are ``(...)``.
+    """
+    pos, neg = A > 0.0, A < 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = b / A
+    lo = np.maximum(np.where(pos, ratio, -np.inf).max(-1), -vmax)
+    hi = np.minimum(np.where(neg, ratio, np.inf).min(-1), vmax)
+    zero_bad = (~pos & ~neg & (b > TOL)).any(-1)
+    return lo, hi, zero_bad
+
+
+def _relaxed_1d(A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, vmax: float) -> np.ndarray:
+    """Exact slack-relaxed solution for single robots ``(K, R)``: rows satisfied now stay hard, the
+    worst shortfall of the violated rows is minimised (the limit of an infinite slack penalty),
+    ties broken toward the proposal ``v (K,)``. Braking (0) is a candidate, so the answer is never
+    worse than braking."""
+    soft = (h < 0.0) & np.isfinite(b)
+    lo, hi, _ = _interval(np.where(soft, 0.0, A), np.where(soft, -np.inf, b), vmax)
+    # candidates: interval ends, 0, each violated row's zero crossing, each pair's crossing
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cross = np.where(soft & (A != 0), b / A, 0.0)
+        da = A[:, :, None] - A[:, None, :]
+        pair = np.where(soft[:, :, None] & soft[:, None, :] & (da != 0), (b[:, :, None] - b[:, None, :]) / da, 0.0)
+    cand = np.concatenate([lo[:, None], hi[:, None], np.zeros((len(v), 1)), v[:, None], cross,
+                           pair.reshape(len(v), -1)], axis=1)
+    cand = np.clip(cand, lo[:, None], hi[:, None])
+    short = np.where(soft[:, None, :], b[:, None, :] - A[:, None, :] * cand[:, :, None], 0.0).max(-1).clip(min=0.0)
+    score = short + 1e-9 * np.abs(cand - v[:, None])
+    return cand[np.arange(len(v)), score.argmin(-1)]
+
+
+_PARAM_KEYS = {f.name for f in fields(BarrierParams)}
+
+
+def _split_options(options: dict[str, Any], own: set[str], factory: str) -> tuple[BarrierParams, dict[str, Any]]:
+    unknown = set(options) - _PARAM_KEYS - own
+    if unknown:
+        raise ConfigError(
+            f"{factory}: unknown option(s) {', '.join(sorted(unknown))}; "
+            f"known: {', '.join(sorted(_PARAM_KEYS | own))}"
+        )
+    params = BarrierParams(**{k: v for k, v in options.items() if k in _PARAM_KEYS})
+    return params, {k: v for k, v in options.items() if k in own}
+
+
+def make_central_filter(solver: str | None = None, **options: Any) -> CentralCbfFilter:
+    """The centralised CBF-QP filter (registry name ``central``).
+
+    Parameters
+    ----------
+    solver : str, optional
+        qpsolvers backend (default `formctl.safety.solvers.DEFAULT_SOLVER`).
+    **options
+        ``gamma``, ``buffer``, ``workspace`` (`BarrierParams`), ``slack_penalty`` and ``steer``.
+
+    Raises
+    ------
+    SolverNotFoundError
+        If the backend is unknown or not installed.
+    ConfigError
+        For an unknown option or an invalid value.
+    """
+    params, own = _split_options(options, {"slack_penalty", "steer"}, "central filter")
+    return CentralCbfFilter(solver=check_solver(solver), params=params, **own)
+
+
+def make_decentral_filter(solver: str | None = None, **options: Any) -> DecentralCbfFilter:
+    """The decentralised CBF filter (registry name ``decentral``).
+
+    Parameters
+    ----------
+    solver : str, optional
+        ``"exact"`` (default: closed form) or a qpsolvers backend.
+    **options
+        ``gamma``, ``buffer``, ``workspace`` (`BarrierParams`), ``sensing_radius`` (m) and ``steer``.
+
+    Raises
+    ------
+    SolverNotFoundError
+        If a named backend is unknown or not installed.
+    ConfigError
+        For an unknown option or an invalid value.
+    """
+    params, own = _split_options(options, {"sensing_radius", "steer"}, "decentral filter")
+    name = "exact" if solver is None or str(solver).lower() == "exact" else check_solver(solver)
+    return DecentralCbfFilter(solver=name, params=params, **own)

@@ -1,0 +1,161 @@
+"""Kabsch projections that respect the safety barriers.
+
+`SafeKabschProjection` is the paper's state projection (each robot moves a fraction alpha
+toward its Kabsch-aligned slot after the dynamics step) with every robot's step shortened,
+``p_i + beta_i alpha (s_i - p_i)`` with ``beta_i`` in [0, 1], so that no barrier of
+`formctl.safety.barriers` is made negative (or, if a disturbance already made it negative,
+more negative). Because every barrier is convex in the positions, its tangent is a lower bound,
+so the limits below are sufficient, not approximate:
+
+* obstacle and workspace barriers: ``beta_i <= h / (-grad h . d_i)`` when the step ``d_i`` lowers ``h``;
+* robot pairs: each robot may spend half of ``h_ij`` (the two halves add up to ``h_ij``);
+* formation pairs: a formation whose shortened steps would push its centroid into another
+  formation's margin takes the uniform step ``beta = min_i beta_i`` instead; a uniform step
+  keeps its centroid (and the Kabsch fit) exactly where they were.
+
+`make_control_projection` is the physically realisable alternative: no state jump at all,
+the Kabsch slots enter the proposed controls as a formation-keeping term, which the safety
+filter then certifies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from formctl.dynamics import OMEGA, THETA, V
+from formctl.errors import ConfigError
+from formctl.kabsch import kabsch_align
+from formctl.safety.barriers import BarrierParams, group_barrier, obstacle_barrier, pair_barrier, workspace_barrier
+from formctl.scenario import World
+
+__all__ = ["SafeKabschProjection", "KabschControlTerm", "make_control_projection", "safe_step_fraction"]
+
+
+def _check_alpha(alpha: float) -> float:
+    if not 0.0 <= float(alpha) <= 1.0:
+        raise ConfigError(f"alpha: must be in [0, 1], got {alpha}")
+    return float(alpha)
+
+
+def _limit(h: np.ndarray, slope: np.ndarray, share: float) -> np.ndarray:
+    """Largest fraction ``t`` in [0, 1] with ``share * max(h, 0) + t * slope >= 0`` (slope: ``grad h . d``)."""
+    room = share * np.maximum(h, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(slope < 0.0, room / -slope, np.inf)
+    return np.clip(np.nan_to_num(t, nan=0.0, posinf=1.0), 0.0, 1.0)
+
+
+def safe_step_fraction(poses: np.ndarray, step: np.ndarray, world: World, params: BarrierParams) -> np.ndarray:
+    """Per-robot fraction ``beta (B, N)`` of the planar ``step (B, N, 2)`` (m) that keeps every
+    robot, obstacle and workspace barrier at ``poses (B, N, 3)`` non-negative (or not worse)."""
+    hp, gp = pair_barrier(poses, world.d_min + params.buffer)
+    beta = _limit(hp, (gp * step[:, :, None, :]).sum(-1), 0.5).min(-1)
+    if world.obstacles.shape[1]:
+        ho, go = obstacle_barrier(poses, world.obstacles, world.d_safe + params.buffer)
+        beta = np.minimum(beta, _limit(ho, (go * step[:, :, None, :]).sum(-1), 1.0).min(-1))
+    if params.workspace:
+        hw, gw = workspace_barrier(poses, world.workspace, world.robot_radius)
+        beta = np.minimum(beta, _limit(hw, (gw * step[:, :, None, :]).sum(-1), 1.0).min(-1))
+    return beta
+
+
+@dataclass(frozen=True)
+class SafeKabschProjection:
+    """The Kabsch state projection, limited so that it cannot break a barrier (a `Projection`).
+
+    Parameters
+    ----------
+    alpha : float
+        Fraction of the way to the aligned slot, in [0, 1] (paper: 0.8).
+    params : BarrierParams
+        The same margins as the filter, so that a projected state keeps the filter feasible.
+    """
+
+    alpha: float = 0.8
+    params: BarrierParams = field(default_factory=BarrierParams)
+    name: str = "safe-state"
+
+    def __post_init__(self) -> None:
+        _check_alpha(self.alpha)
+
+    def fractions(self, poses: np.ndarray, world: World) -> np.ndarray:
+        """The step fraction ``beta (B, N)`` each robot is allowed."""
+        fs = world.formations
+        fit = kabsch_align(poses, fs)
+        step = self.alpha * (fit.slots - poses[..., :2])
+        beta = safe_step_fraction(poses, step, world, self.params)
+        if fs.n_formations > 1:
+            d = world.d_group + self.params.buffer
+            h0, _ = group_barrier(poses, fs, d)
+            moved = poses[..., :2] + beta[..., None] * step
+            h1, _ = group_barrier(moved, fs, d)
+            worse = (h1 < np.minimum(h0, 0.0)).any(-1)  # (B, M)
+            member = fs.onehot.T[None] > 0  # (1, M, N)
+            uniform = np.where(member, beta[:, None, :], np.inf).min(-1)  # (B, M)
+            beta = np.where(worse[:, fs.group], uniform[:, fs.group], beta)
+        return beta
+
+    def project(self, poses: np.ndarray, world: World) -> np.ndarray:
+        """Projected poses ``(B, N, 3)`` (headings unchanged)."""
+        fit = kabsch_align(poses, world.formations)
+        beta = self.fractions(poses, world)
+        out = poses.copy()
+        out[..., :2] += (beta * self.alpha)[..., None] * (fit.slots - poses[..., :2])
+        return out
+
+
+@dataclass(frozen=True)
+class KabschControlTerm:
+    """Formation keeping as a control term (a `ControlTerm`): no state jump.
+
+    With ``d = s_i - p_i`` the robot's offset from its Kabsch slot, split along its heading
+    ``e`` and normal ``n``, the term adds ``(alpha / dt) d.e`` to the speed (so one step covers
+    the fraction alpha of the along-track offset, as the state projection would) and
+    ``k_lateral (d.n) sign(v)`` to the heading rate (turning toward the slot in the direction of
+    travel; a unicycle cannot move sideways).
+
+    Parameters
+    ----------
+    alpha : float
+        In [0, 1] (paper: 0.8).
+    k_lateral : float
+        Heading-rate gain on the cross-track offset, rad/s per metre.
+    """
+
+    alpha: float = 0.8
+    k_lateral: float = 4.0
+    name: str = "control"
+
+    def __post_init__(self) -> None:
+        _check_alpha(self.alpha)
+        if not (np.isfinite(self.k_lateral) and self.k_lateral >= 0.0):
+            raise ConfigError(f"k_lateral: must be a finite number >= 0 (rad/s per m), got {self.k_lateral}")
+
+    def apply(self, poses: np.ndarray, controls: np.ndarray, world: World) -> np.ndarray:
+        """Controls ``(B, N, 2)`` with the formation-keeping term added (not yet clipped)."""
+        fit = kabsch_align(poses, world.formations)
+        d = fit.slots - poses[..., :2]
+        th = poses[..., THETA]
+        c, s = np.cos(th), np.sin(th)
+        along = d[..., 0] * c + d[..., 1] * s
+        cross = -d[..., 0] * s + d[..., 1] * c
+        out = np.array(controls, dtype=float, copy=True)
+        out[..., V] += self.alpha / world.dt * along
+        out[..., OMEGA] += self.k_lateral * cross * np.where(out[..., V] < 0.0, -1.0, 1.0)
+        return out
+
+
+def make_control_projection(alpha: float = 0.8, k_lateral: float = 4.0) -> KabschControlTerm:
+    """The ``control`` projection mode: Kabsch slots as a formation-keeping control term.
+
+    Parameters
+    ----------
+    alpha : float
+        In [0, 1].
+    k_lateral : float
+        rad/s per metre of cross-track offset.
+    """
+    return KabschControlTerm(alpha=alpha, k_lateral=k_lateral)
+

@@ -1,0 +1,161 @@
+"""QP backends of the safety filter, chosen by name, all through qpsolvers.
+
+The table below records, per backend, whether it wants sparse matrices and which options
+make its answers meet the filter's 1e-6 row check (OSQP's and proxsuite's defaults do not).
+Every answer is re-checked by the filter itself, so a loose backend costs fallbacks, never
+safety.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from formctl.errors import SolverNotFoundError
+
+__all__ = ["BACKENDS", "DEFAULT_SOLVER", "PREFERENCE", "installed_solvers", "check_solver", "QpResult", "solve_qp"]
+
+
+@dataclass(frozen=True)
+class Backend:
+    """How to call one qpsolvers backend: sparse input, options, warm start."""
+
+    sparse: bool = False
+    options: tuple[tuple[str, Any], ...] = ()
+    warm_start: bool = False
+
+
+#: Tightened options where a backend's defaults miss the 1e-6 check (measured, docs/safety.md).
+BACKENDS: dict[str, Backend] = {
+    "daqp": Backend(),
+    "quadprog": Backend(),
+    "proxqp": Backend(options=(("eps_abs", 1e-9), ("eps_rel", 0.0)), warm_start=True),
+    "osqp": Backend(sparse=True, options=(("eps_abs", 1e-9), ("eps_rel", 1e-9), ("polish", True),
+                                          ("max_iter", 20000)), warm_start=True),
+    "clarabel": Backend(sparse=True),
+    "highs": Backend(sparse=True),
+    "cvxopt": Backend(),
+    "scs": Backend(sparse=True, options=(("eps_abs", 1e-9), ("eps_rel", 1e-9)), warm_start=True),
+    "piqp": Backend(),
+    "qpalm": Backend(sparse=True, warm_start=True),
+    "hpipm": Backend(),
+    "ecos": Backend(sparse=True),
+    "gurobi": Backend(sparse=True),
+    "mosek": Backend(sparse=True),
+}
+
+#: Fastest first among those meeting the 1e-6 check in ``benchmarks/bench_filter.py``.
+PREFERENCE = ("daqp", "quadprog", "proxqp", "piqp", "clarabel", "osqp", "highs", "cvxopt", "scs")
+
+
+def installed_solvers() -> list[str]:
+    """Names of the qpsolvers backends installed here."""
+    import qpsolvers
+
+    return list(qpsolvers.available_solvers)
+
+
+def _default() -> str:
+    have = set(installed_solvers())
+    for name in PREFERENCE:
+        if name in have:
+            return name
+    return "daqp"
+
+
+DEFAULT_SOLVER: str = _default()
+
+
+def check_solver(name: str | None) -> str:
+    """The backend to use for ``name`` (``None``: the default), verified to be installed.
+
+    Raises
+    ------
+    SolverNotFoundError
+        For an unknown or uninstalled backend; the message lists the installed ones.
+    """
+    if name is None:
+        name = DEFAULT_SOLVER
+    name = str(name).lower()
+    have = installed_solvers()
+    if name not in have:
+        if name in BACKENDS:
+            raise SolverNotFoundError(
+                f"--solver: QP solver {name!r} is not installed (pip install {name}); installed: {', '.join(have)}"
+            )
+        raise SolverNotFoundError(f"--solver: unknown QP solver {name!r}; installed: {', '.join(have)}")
+    return name
+
+
+@dataclass(frozen=True)
+class QpResult:
+    """One QP answer, before the filter's own re-check.
+
+    Attributes
+    ----------
+    x : ndarray, shape (n,) or None
+        The primal solution (``None`` if the backend found none).
+    found : bool
+        The backend claims success.
+    seconds : float
+        Wall time of the backend call.
+    """
+
+    x: np.ndarray | None
+    found: bool
+    seconds: float
+
+
+def solve_qp(
+    solver: str,
+    P: np.ndarray,
+    q: np.ndarray,
+    G: np.ndarray | None,
+    h: np.ndarray | None,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    initvals: np.ndarray | None = None,
+) -> QpResult:
+    """Solve ``min 1/2 x'Px + q'x  s.t.  G x <= h, lb <= x <= ub`` with backend ``solver``.
+
+    Parameters
+    ----------
+    solver : str
+        An installed qpsolvers backend name (see `check_solver`).
+    P : ndarray, shape (n, n)
+    q : ndarray, shape (n,)
+    G : ndarray, shape (r, n), or None
+    h : ndarray, shape (r,), or None
+    lb, ub : ndarray, shape (n,)
+    initvals : ndarray, shape (n,), optional
+        Warm start, passed only to backends that use one.
+
+    Returns
+    -------
+    QpResult
+    """
+    from qpsolvers import Problem, solve_problem
+
+    be = BACKENDS.get(solver, Backend())
+    if be.sparse:
+        P = sp.csc_matrix(P)
+        G = None if G is None else sp.csc_matrix(G)
+    if G is not None and G.shape[0] == 0:
+        G = h = None
+    t0 = time.perf_counter()
+    try:
+        sol = solve_problem(
+            Problem(P, q, G, h, lb=lb, ub=ub),
+            solver=solver,
+            initvals=initvals if be.warm_start else None,
+            **dict(be.options),
+        )
+        x = sol.x if sol.found and sol.x is not None and np.all(np.isfinite(sol.x)) else None
+        found = x is not None
+    except Exception:  # noqa: BLE001 - any backend failure becomes "not found"; the filter falls back
+        x, found = None, False
+    return QpResult(x=None if x is None else np.asarray(x, float), found=found, seconds=time.perf_counter() - t0)
