@@ -1,0 +1,98 @@
+"""``formctl eval CHECKPOINT|CONTROLLER|GUIDANCE``: the paper's Table III/IV/V columns over many episodes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formctl.builder import PipelineSpec, build_pipeline
+from formctl.commands.common import add_episode_args, add_pipeline_args, evaluate, scenario_configs
+from formctl.dynamics import GaussianDisturbance
+from formctl.errors import ConfigError
+from formctl.io import atomic_write_text
+from formctl.registry import GUIDANCE
+
+COLUMNS = (
+    ("success", "success %"),
+    ("reward", "avg. reward"),
+    ("steps_success", "steps (succ.)"),
+    ("time_to_goal", "time to goal s"),
+    ("formation_error", "form. err m"),
+    ("collisions", "collisions/ep"),
+)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``eval``."""
+    p = sub.add_parser("eval", help="evaluate a checkpoint, a controller or a guidance law (Tables III-V)")
+    p.add_argument("target", help="checkpoint/policy file, registered controller (residual-td3, ...) or guidance law")
+    p.add_argument("--scenario", default="random", help="random (one random scenario per episode), paper, or a TOML path")
+    add_episode_args(p, default_out="results/eval")
+    add_pipeline_args(p)
+    p.set_defaults(episodes=100, seed=10000)
+    p.add_argument("--mismatch", default=None, help="model mismatch, e.g. gain_v=0.8,bias_omega=0.1,slip=0.2")
+    p.set_defaults(func=main)
+
+
+def table_summary(episodes: list[dict[str, Any]]) -> dict[str, tuple[float, float]]:
+    """Mean and std of the table columns (success in %, steps and time to goal over successes)."""
+    succ = np.array([e["success"] for e in episodes], float)
+    cols: dict[str, np.ndarray] = {
+        "success": 100 * succ,
+        "reward": np.array([e["reward"] for e in episodes], float),
+        "steps_success": np.array([e["steps"] for e in episodes if e["success"]], float),
+        "time_to_goal": np.array([e["time_to_goal"] for e in episodes if e["success"]], float),
+        "formation_error": np.array([e["formation_error"] for e in episodes], float),
+        "collisions": np.array([e["collisions"] for e in episodes], float),
+    }
+    return {k: (float(v.mean()), float(v.std())) if v.size else (float("nan"), float("nan")) for k, v in cols.items()}
+
+
+def format_rows(rows: dict[str, dict[str, tuple[float, float]]]) -> str:
+    """Plain-text table, one row per setting, ``mean ± std`` cells."""
+    header = ["setting"] + [t for _, t in COLUMNS]
+    lines = [header]
+    for name, s in rows.items():
+        cells = [name]
+        for key, _ in COLUMNS:
+            m, sd = s[key]
+            prec = 3 if key == "formation_error" else 1
+            cells.append("-" if np.isnan(m) else f"{m:.{prec}f} ± {sd:.{prec}f}")
+        lines.append(cells)
+    widths = [max(len(r[c]) for r in lines) for c in range(len(header))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Evaluate ``args.target`` and write episodes, ``metrics.json`` and ``table.json``."""
+    from formctl.rl.mismatch import MismatchPlant, parse_mismatch  # numpy only, no torch
+
+    if args.controller is not None:
+        raise ConfigError("--controller: give the controller or checkpoint as the positional TARGET")
+    guidance, controller = args.guidance, args.target
+    if args.target in GUIDANCE:
+        guidance, controller = args.target, None
+    spec = PipelineSpec(
+        guidance=guidance, controller=controller, filter=args.filter, solver=args.solver, projection=args.projection,
+        alpha=args.alpha, noise=args.noise, gate=args.gate,
+    )
+    pipeline = build_pipeline(spec)
+    mm = parse_mismatch(args.mismatch)
+    if not mm.nominal:
+        pipeline.plant = MismatchPlant(mm, GaussianDisturbance() if args.noise else None)
+    configs = scenario_configs(args.scenario, args.episodes, args.seed)
+    seeds = [args.seed + i for i in range(args.episodes)]
+    meta = {"config": {"target": args.target, "scenario": args.scenario, "pipeline": spec.as_dict(),
+                       "mismatch": mm.as_dict(), "seed": args.seed}}
+    out = Path(args.out)
+    doc = evaluate(configs, pipeline, seeds, out, batch=args.batch, meta=meta, overwrite=args.overwrite)
+    label = f"{args.target} {'disturbed' if args.noise else 'nominal'}{'' if mm.nominal else ' mismatch'}"
+    summary = table_summary(doc["episodes"])
+    atomic_write_text(out / "table.json", json.dumps({"setting": label, **meta, "columns": summary}, indent=2))
+    print(format_rows({label: summary}))
+    print(f"wrote {len(doc['episodes'])} episodes, metrics.json and table.json to {out}")
+    return 0

@@ -1,0 +1,97 @@
+"""``formctl train``: train a residual TD3 or DDPG policy over a guidance law (see docs/rl.md)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from formctl.commands.common import add_episode_args, add_pipeline_args
+from formctl.errors import ConfigError
+
+RUN_FILES = ("checkpoint.pt", "log.jsonl", "eval.jsonl", "config.json", "best.pt", "learning_curve.png")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``train``."""
+    p = sub.add_parser("train", help="train a residual TD3/DDPG policy (needs the rl extra)")
+    p.add_argument("--algo", default="td3", choices=("td3", "ddpg"), help="learning algorithm")
+    add_episode_args(p, default_out="runs/train")
+    add_pipeline_args(p)
+    p.set_defaults(episodes=2000, batch=16)
+    p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its checkpoint")
+    p.add_argument("--mismatch", default=None, help="model mismatch, e.g. gain_v=0.8,bias_omega=0.1,slip=0.2")
+    p.add_argument("--residual-scale", type=float, default=1.0, help="residual bound as a fraction of (v_max, omega_max)")
+    p.add_argument("--action-l2", type=float, default=0.0, help="weight of mean(a^2) in the actor loss")
+    p.add_argument("--actor-warmup", type=int, default=0, help="critic-only updates before the actor learns")
+    p.add_argument("--warmup", type=int, default=5000, help="random-action transitions before updates")
+    p.add_argument("--hidden", default="128,128", help="hidden layer widths, comma-separated")
+    p.add_argument("--updates-per-step", type=int, default=1, help="gradient updates per batched step")
+    p.add_argument("--buffer-size", type=int, default=1_000_000, help="replay buffer capacity (transitions)")
+    p.add_argument("--eval-every", type=int, default=200, help="episodes between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=20, help="scenarios per evaluation")
+    p.add_argument("--checkpoint-every", type=int, default=200, help="episodes between checkpoints")
+    p.add_argument("--minutes", type=float, default=None, help="stop (resumably) after this much wall time")
+    p.add_argument("--no-buffer", action="store_true", help="leave the replay buffer out of checkpoints")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=main)
+
+
+def _config(args: argparse.Namespace):  # noqa: ANN202 - TrainConfig (imported lazily)
+    from formctl.rl.env import EnvConfig
+    from formctl.rl.mismatch import parse_mismatch
+    from formctl.rl.td3 import AlgoConfig
+    from formctl.rl.train import TrainConfig
+
+    if args.controller is not None:
+        raise ConfigError("--controller: train learns the corrector itself; give --guidance only")
+    try:
+        hidden = tuple(int(h) for h in args.hidden.split(","))
+    except ValueError:
+        raise ConfigError(f"--hidden: expected comma-separated integers, got {args.hidden!r}") from None
+    env = EnvConfig(
+        guidance=args.guidance, filter=args.filter, solver=args.solver, projection=args.projection, alpha=args.alpha,
+        gate=args.gate, noise=args.noise, mismatch=parse_mismatch(args.mismatch).as_dict() if args.mismatch else {},
+        residual_scale=args.residual_scale,
+    )
+    algo = AlgoConfig.preset(
+        args.algo, warmup=args.warmup, hidden=hidden, updates_per_step=args.updates_per_step,
+        actor_warmup=args.actor_warmup, action_l2=args.action_l2, buffer_size=args.buffer_size,
+    )
+    return TrainConfig(
+        algo=algo, env=env, episodes=args.episodes, num_envs=args.batch, seed=args.seed, eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every, save_buffer=not args.no_buffer,
+        max_minutes=args.minutes,
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    """Train, or resume with ``--resume DIR`` (the saved configuration is used; ``--episodes`` may extend it)."""
+    try:
+        from formctl.rl.train import train
+    except ModuleNotFoundError as exc:
+        raise ConfigError(f"train: needs {exc.name!r}; install formctl[rl]") from None
+    if args.resume is not None:
+        from formctl.rl.residual import load_checkpoint_file
+        from formctl.rl.train import TrainConfig
+
+        out = Path(args.resume)
+        saved = TrainConfig.from_dict(load_checkpoint_file(out / "checkpoint.pt")["config"])
+        episodes = args.episodes if args.episodes != 2000 else saved.episodes
+        cfg = TrainConfig.from_dict({**saved.as_dict(), "episodes": episodes})
+        result = train(cfg, out, resume=True, progress=not args.no_progress)
+    else:
+        cfg = _config(args)
+        out = Path(args.out)
+        if args.overwrite:
+            for name in RUN_FILES:
+                (out / name).unlink(missing_ok=True)
+        result = train(cfg, out, progress=not args.no_progress)
+    ev = result["last_eval"]
+    if ev:
+        print(
+            f"{cfg.algo.algo}: {result['episodes']} episodes, {result['env_steps']} env steps, "
+            f"{result['wall_time']:.0f} s; last evaluation: success {100 * ev['success_rate']:.1f} %, "
+            f"reward {ev['mean_reward']:.1f}, collisions/ep {ev['collisions']:.2f}"
+        )
+    print(f"run folder: {out} (checkpoint.pt, best.pt, log.jsonl, eval.jsonl, learning_curve.png)")
+    return 0

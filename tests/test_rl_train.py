@@ -1,0 +1,158 @@
+"""Training: log contract, exact resumption after a kill, atomic checkpoints, CLI, and (slow) learning."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from formctl.cli import main as cli
+from formctl.errors import CheckpointError, ConfigError
+from formctl.rl.env import EnvConfig
+from formctl.rl.residual import load_checkpoint_file, load_corrector
+from formctl.rl.td3 import AlgoConfig
+from formctl.rl.train import TrainConfig, goal_radius_at, train
+
+LOG_KEYS = {"episode", "env_steps", "reward", "success", "goal_radius", "critic_loss", "actor_loss", "wall_time"}
+EVAL_KEYS = {"episode", "env_steps", "success_rate", "mean_reward", "formation_error", "collisions"}
+
+
+def tiny(algo="td3", **kw):
+    base = dict(
+        algo=AlgoConfig.preset(algo, warmup=100, batch_size=32, buffer_size=20_000, hidden=(16, 16)),
+        env=EnvConfig(horizon=25), episodes=8, num_envs=2, eval_every=4, eval_episodes=2, checkpoint_every=2,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _lines(path):
+    return [json.loads(x) for x in path.read_text().splitlines()]
+
+
+class Killed(Exception):
+    pass
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, algo):
+    cfg = tiny(algo)
+    full = tmp_path / "full"
+    train(cfg, full, progress=False)
+
+    cut = tmp_path / "cut"
+
+    def kill(done):
+        if done >= 4:
+            raise Killed  # simulates a kill right after the checkpoint at 4 episodes
+
+    with pytest.raises(Killed):
+        train(cfg, cut, progress=False, on_checkpoint=kill)
+    state = load_checkpoint_file(cut / "checkpoint.pt")
+    assert state["counters"]["episodes_done"] == 4
+    train(None, cut, resume=True, progress=False)
+
+    a, b = load_checkpoint_file(full / "checkpoint.pt"), load_checkpoint_file(cut / "checkpoint.pt")
+    assert a["counters"]["env_steps"] == b["counters"]["env_steps"]
+    for key in ("actor", "critics", "actor_target", "critics_target"):
+        for name, t in a["agent"][key].items():
+            assert torch.equal(t, b["agent"][key][name]), (key, name)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
+    assert strip(_lines(full / "log.jsonl")) == strip(_lines(cut / "log.jsonl"))
+    assert _lines(full / "eval.jsonl") == _lines(cut / "eval.jsonl")
+
+
+def test_run_folder_follows_the_logging_contract(tmp_path):
+    cfg = tiny()
+    train(cfg, tmp_path, progress=False)
+    log = _lines(tmp_path / "log.jsonl")
+    assert len(log) == 8 and [r["episode"] for r in log] == list(range(1, 9))
+    for r in log:
+        assert set(r) == LOG_KEYS
+        assert isinstance(r["success"], bool) and isinstance(r["env_steps"], int)
+        assert r["critic_loss"] is None or isinstance(r["critic_loss"], float)
+    assert np.all(np.diff([r["env_steps"] for r in log]) >= 0)
+    ev = _lines(tmp_path / "eval.jsonl")
+    assert [r["episode"] for r in ev] == [4, 8] and all(set(r) == EVAL_KEYS for r in ev)
+    for name in ("learning_curve.png", "checkpoint.pt", "config.json", "best.pt"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert TrainConfig.from_dict(json.loads((tmp_path / "config.json").read_text())) == cfg
+    load_corrector(tmp_path / "best.pt")
+    load_corrector(tmp_path / "checkpoint.pt")
+    with pytest.raises(ConfigError, match="already holds"):
+        train(cfg, tmp_path, progress=False)
+
+
+def test_curriculum_shrinks_the_goal_radius_linearly():
+    cfg = TrainConfig(episodes=100, curriculum_fraction=0.5)
+    assert goal_radius_at(cfg, 0) == 0.5
+    assert goal_radius_at(cfg, 25) == pytest.approx(0.34)
+    assert goal_radius_at(cfg, 50) == pytest.approx(0.18)
+    assert goal_radius_at(cfg, 90) == pytest.approx(0.18)
+
+
+def test_a_checkpoint_killed_mid_write_leaves_the_previous_one_intact(tmp_path, monkeypatch):
+    cfg = tiny(episodes=4)
+    train(cfg, tmp_path, progress=False)
+    before = (tmp_path / "checkpoint.pt").read_bytes()
+    real_save = torch.save
+
+    def dying_save(obj, fh, *a, **k):
+        real_save({"format": "partial"}, fh)  # some bytes reach the temporary file ...
+        raise KeyboardInterrupt  # ... and the process is killed
+
+    monkeypatch.setattr(torch, "save", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg.__class__(**{**cfg.__dict__, "episodes": 8}), tmp_path, resume=True, progress=False)
+    monkeypatch.setattr(torch, "save", real_save)
+    assert (tmp_path / "checkpoint.pt").read_bytes() == before
+    assert load_checkpoint_file(tmp_path / "checkpoint.pt")["counters"]["episodes_done"] == 4
+    assert not list(tmp_path.glob(".checkpoint.pt.*"))
+
+
+def test_resume_refuses_a_policy_file(tmp_path):
+    cfg = tiny(episodes=4)
+    train(cfg, tmp_path, progress=False)
+    (tmp_path / "checkpoint.pt").write_bytes((tmp_path / "best.pt").read_bytes())
+    with pytest.raises(CheckpointError, match="policy file"):
+        train(None, tmp_path, resume=True, progress=False)
+
+
+def test_cli_train_then_eval(tmp_path, capsys):
+    run = tmp_path / "run"
+    rc = cli(["train", "--algo", "ddpg", "--episodes", "4", "--batch", "2", "--out", str(run), "--warmup", "100",
+              "--hidden", "16,16", "--eval-every", "4", "--eval-episodes", "2", "--buffer-size", "20000",
+              "--checkpoint-every", "2", "--no-progress"])
+    assert rc == 0 and (run / "best.pt").exists()
+    rc = cli(["train", "--resume", str(run), "--episodes", "6", "--no-progress"])
+    assert rc == 0 and len(_lines(run / "log.jsonl")) == 6
+    out = tmp_path / "ev"
+    rc = cli(["eval", str(run / "best.pt"), "--episodes", "3", "--out", str(out), "--mismatch", "gain_v=0.9"])
+    assert rc == 0
+    table = json.loads((out / "table.json").read_text())
+    assert set(table["columns"]) == {"success", "reward", "steps_success", "time_to_goal", "formation_error", "collisions"}
+    assert len(list(out.glob("episode_*.npz"))) == 3
+    assert "success %" in capsys.readouterr().out
+    assert cli(["eval", "paper", "--episodes", "2", "--out", str(tmp_path / "g"), "--mismatch", "bogus=1"]) == 2
+    assert cli(["train", "--controller", "random", "--out", str(tmp_path / "x")]) == 2
+
+
+@pytest.mark.slow
+def test_short_training_learns(tmp_path):
+    """A real (two-minute) TD3 run: the critic's loss falls and the evaluated return beats a random policy."""
+    from formctl.correctors import RandomResidual
+    from formctl.rl.train import evaluate_policy
+
+    cfg = TrainConfig(
+        algo=AlgoConfig(warmup=2000, batch_size=128, buffer_size=200_000, hidden=(64, 64), actor_warmup=500),
+        env=EnvConfig(horizon=120), episodes=160, num_envs=16, eval_every=80, eval_episodes=8, checkpoint_every=80,
+        seed=1,
+    )
+    train(cfg, tmp_path, progress=False)
+    log = _lines(tmp_path / "log.jsonl")
+    losses = [r["critic_loss"] for r in log if r["critic_loss"] is not None]
+    assert np.mean(losses[-20:]) < np.mean(losses[:20])
+    seeds = [cfg.eval_seed + i for i in range(cfg.eval_episodes)]
+    trained = evaluate_policy(load_corrector(tmp_path / "checkpoint.pt"), cfg.env, seeds)
+    random = evaluate_policy(RandomResidual(bound=1.0, seed=0), cfg.env, seeds)
+    assert trained["mean_reward"] > random["mean_reward"]
