@@ -253,7 +253,8 @@ def plot_ablation_bars(rows, path: str | Path, keys: tuple[str, ...] = ("success
                     continue
                 xs.append(i + (j - (len(conds) - 1) / 2) * width)
                 ms.append(s.mean * scale)
-                lo.append(max(s.mean - (s.lo if np.isfinite(s.lo) else s.mean), 0.0) * scale)
+                # every figure is >= 0: a whisker below zero says nothing (t intervals of skewed counts)
+                lo.append(min(max(s.mean - (s.lo if np.isfinite(s.lo) else s.mean), 0.0), s.mean) * scale)
                 hi.append(max((s.hi if np.isfinite(s.hi) else s.mean) - s.mean, 0.0) * scale)
             ax.bar(xs, ms, width, yerr=[lo, hi], capsize=3, color=COLORS[j % len(COLORS)], label=cond)
         ax.set_xticks(range(len(names)))
