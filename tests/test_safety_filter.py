@@ -1,0 +1,247 @@
+"""The CBF-QP safety filters: constraint satisfaction, pass-through, fallbacks, errors, closed loop."""
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from formctl.builder import PipelineSpec, build_pipeline
+from formctl.dynamics import unicycle_step
+from formctl.errors import ConfigError, SolverNotFoundError, StateError
+from formctl.pipeline import FilterResult, Pipeline, SafetyFilter
+from formctl.safety.barriers import BarrierParams, barrier_values, central_rows
+from formctl.safety.cbf_qp import make_central_filter, make_decentral_filter, row_violation
+from formctl.safety.solvers import DEFAULT_SOLVER, installed_solvers
+from formctl.scenario import build_world, paper_scenario, random_scenario
+from formctl.simulator import simulate
+
+PARAMS = BarrierParams()
+SOLVERS = installed_solvers()
+WORLD = build_world([paper_scenario(), random_scenario(7)])
+
+
+def _flat(values: dict) -> np.ndarray:
+    b = values["pair"].shape[0]
+    return np.concatenate([values[k].reshape(b, -1) for k in ("pair", "obstacle", "group", "workspace")], axis=1)
+
+
+def _instance(seed: int, spread: float = 0.3):
+    """Random poses near the starts (robots within reach of each other) and full-speed proposals."""
+    rng = np.random.default_rng(seed)
+    shape = WORLD.start.shape[:2]
+    poses = WORLD.start.copy()
+    poses[..., :2] += rng.normal(0.0, spread, shape + (2,))
+    poses[..., 2] = rng.uniform(-np.pi, np.pi, shape)
+    u = rng.uniform(-1.0, 1.0, shape + (2,)) * WORLD.bounds
+    return poses, u
+
+
+def _assert_certified(poses, u_in, res: FilterResult, world=WORLD, params=PARAMS):
+    u = res.controls
+    assert u.shape == u_in.shape
+    assert np.all(np.abs(u[..., 0]) <= world.v_max + 1e-9)
+    assert np.all(np.abs(u[..., 1]) <= world.omega_max + 1e-9)
+    rows = central_rows(poses, world, params)  # rebuilt here, independent of the filter's own check
+    assert row_violation(rows.A, rows.b, u[..., 0]).max() <= 1e-6
+    h0 = _flat(barrier_values(poses, world, params))
+    h1 = _flat(barrier_values(unicycle_step(poses, u, world.dt), world, params))
+    assert np.all(h1 >= (1 - params.gamma) * h0 - 1e-6)
+    assert np.all(h1 >= -1e-6)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@settings(max_examples=15)
+@given(seed=st.integers(0, 100_000))
+def test_central_filter_certifies_random_feasible_instances(solver, seed):
+    poses, u = _instance(seed)
+    assume((_flat(barrier_values(poses, WORLD, PARAMS)) >= 0).all())
+    res = make_central_filter(solver).filter(poses, u, WORLD)
+    assert res.solved.all() and not res.fallback.any()
+    assert np.all(res.slack == 0)
+    _assert_certified(poses, u, res)
+
+
+@pytest.mark.parametrize("solver", ["exact", DEFAULT_SOLVER])
+@settings(max_examples=25)
+@given(seed=st.integers(0, 100_000))
+def test_decentral_filter_certifies_random_feasible_instances(solver, seed):
+    poses, u = _instance(seed)
+    assume((_flat(barrier_values(poses, WORLD, PARAMS)) >= 0).all())
+    res = make_decentral_filter(solver).filter(poses, u, WORLD)
+    assert res.solved.all()
+    _assert_certified(poses, u, res)
+
+
+@settings(max_examples=20)
+@given(seed=st.integers(0, 100_000))
+def test_backends_agree_on_the_optimum(seed):
+    poses, u = _instance(seed)
+    assume((_flat(barrier_values(poses, WORLD, PARAMS)) >= 0).all())
+    ref = make_central_filter("quadprog", steer=False).filter(poses, u, WORLD).controls
+    for solver in ("daqp", "clarabel", "cvxopt"):
+        if solver in SOLVERS:
+            got = make_central_filter(solver, steer=False).filter(poses, u, WORLD).controls
+            np.testing.assert_allclose(got, ref, atol=1e-5)
+    # the centralised optimum is never farther from the proposal than the decentralised answer
+    dec = make_decentral_filter(steer=False).filter(poses, u, WORLD).controls
+    v = np.clip(u[..., 0], -WORLD.v_max, WORLD.v_max)
+    assert np.all(((ref[..., 0] - v) ** 2).sum(-1) <= ((dec[..., 0] - v) ** 2).sum(-1) + 1e-8)
+
+
+@pytest.mark.parametrize("make", [make_central_filter, make_decentral_filter])
+@settings(max_examples=20)
+@given(seed=st.integers(0, 100_000))
+def test_safe_proposal_passes_through_unchanged(make, seed):
+    poses, u = _instance(seed)
+    assume((_flat(barrier_values(poses, WORLD, PARAMS)) >= 0).all())
+    filt = make()
+    once = filt.filter(poses, u, WORLD).controls
+    twice = filt.filter(poses, once, WORLD)
+    np.testing.assert_array_equal(twice.controls, once)
+    assert twice.solved.all()
+
+
+def test_formation_driving_in_open_space_is_not_touched():
+    world = build_world([paper_scenario()])
+    u = np.tile([0.6, 0.2], (1, world.n_robots, 1))
+    for filt in (make_central_filter(), make_decentral_filter()):
+        res = filt.filter(world.start, u, world)
+        np.testing.assert_array_equal(res.controls, u)
+        assert res.solved.all() and res.active.sum() == 0
+
+
+def test_blocking_obstacle_is_stopped_exactly_at_the_decay_rate():
+    """One robot driving straight at an obstacle: the single active row gives v in closed form."""
+    world = build_world([paper_scenario()])
+    poses = world.start.copy()
+    ox, oy, r = world.obstacles[0, 0]
+    gap = 0.2
+    poses[0, 0] = [ox - r - world.d_safe - PARAMS.buffer - gap, oy, 0.0]  # facing the obstacle centre
+    u = np.zeros((1, world.n_robots, 2))
+    u[0, 0, 0] = world.v_max
+    for filt in (make_central_filter(steer=False), make_decentral_filter(steer=False)):
+        res = filt.filter(poses, u, world)
+        assert res.controls[0, 0, 0] == pytest.approx(PARAMS.gamma * gap / world.dt, abs=1e-7)
+        assert res.active[0] >= 1 and res.solved.all()
+
+
+def _inside_margin(heading: float):
+    world = build_world([paper_scenario()])
+    poses = world.start.copy()
+    ox, oy, r = world.obstacles[0, 0]
+    poses[0, 0] = [ox + r + world.d_safe + PARAMS.buffer - 0.05, oy, heading]  # 5 cm inside the margin
+    u = np.zeros((1, world.n_robots, 2))
+    u[0, 0] = [-world.v_max, 0.5]  # proposes to drive into the obstacle
+    return world, poses, u
+
+
+@pytest.mark.parametrize("make", [make_central_filter, make_decentral_filter])
+def test_infeasible_instance_reports_the_fallback(make):
+    # nearly tangent: even full speed cannot restore h at the decay rate (needs v cos(theta) >= 0.125 m/s)
+    world, poses, u = _inside_margin(np.pi / 2 - 0.05)
+    res = make().filter(poses, u, world)
+    assert not res.solved[0] and res.fallback[0]
+    assert res.slack[0] > 0
+    rows = central_rows(poses, world, PARAMS)
+    viol = row_violation(rows.A, rows.b, res.controls[..., 0])
+    braking = row_violation(rows.A, rows.b, np.zeros((1, world.n_robots)))
+    assert viol.max() <= braking.max() + 1e-9  # never worse than braking
+    # the proposal (backward, deeper in) is refused; the least violation is full speed outward
+    assert res.controls[0, 0, 0] == pytest.approx(world.v_max)
+
+
+@pytest.mark.parametrize("make", [make_central_filter, make_decentral_filter])
+def test_violated_state_facing_out_recovers_without_fallback(make):
+    world, poses, u = _inside_margin(0.0)  # facing away from the obstacle
+    res = make().filter(poses, u, world)
+    assert res.solved[0]
+    assert res.controls[0, 0, 0] >= PARAMS.gamma * 0.05 / world.dt - 1e-6
+
+
+def test_steer_only_changes_heading_rates_of_slowed_robots():
+    poses, u = _instance(11)
+    plain = make_central_filter(steer=False).filter(poses, u, WORLD).controls
+    steered = make_central_filter(steer=True).filter(poses, u, WORLD).controls
+    np.testing.assert_array_equal(plain[..., 0], steered[..., 0])
+    slowed = np.abs(plain[..., 0]) < np.abs(np.clip(u[..., 0], -1.4, 1.4)) - 0.05 * WORLD.v_max
+    np.testing.assert_array_equal(plain[..., 1][~slowed], steered[..., 1][~slowed])
+    np.testing.assert_array_equal(plain[..., 1], np.clip(u[..., 1], -WORLD.omega_max, WORLD.omega_max))
+
+
+def test_protocol_and_bad_input():
+    filt = make_central_filter()
+    assert isinstance(filt, SafetyFilter) and filt.name == "central"
+    assert isinstance(make_decentral_filter(), SafetyFilter)
+    poses, u = _instance(1)
+    with pytest.raises(StateError, match="shape"):
+        filt.filter(poses[..., :2], u, WORLD)
+    with pytest.raises(StateError, match="shape"):
+        filt.filter(poses, u[:, :5], WORLD)
+    bad = poses.copy()
+    bad[1, 4, 0] = np.nan
+    with pytest.raises(StateError, match="robot 4 in environment 1"):
+        filt.filter(bad, u, WORLD)
+
+
+def test_unknown_solver_and_option_are_refused(capsys):
+    with pytest.raises(SolverNotFoundError, match="unknown QP solver 'nope'"):
+        make_central_filter("nope")
+    with pytest.raises(SolverNotFoundError):
+        make_decentral_filter("nope")
+    with pytest.raises(ConfigError, match="colour"):
+        make_central_filter(colour="red")
+    with pytest.raises(ConfigError, match="gamma"):
+        make_decentral_filter(gamma=2.0)
+    from formctl.cli import main
+
+    assert main(["run", "paper", "--filter", "central", "--solver", "nope", "--out", "/tmp/never"]) == 2
+    assert "nope" in capsys.readouterr().err
+
+
+def test_too_small_sensing_radius_is_refused():
+    filt = make_decentral_filter(sensing_radius=0.8)
+    poses, u = _instance(0)
+    with pytest.raises(ConfigError, match="sensing_radius"):
+        filt.filter(poses, u, WORLD)
+
+
+def test_builder_switches_the_filter():
+    assert build_pipeline(PipelineSpec(filter="none")).safety_filter is None
+    assert build_pipeline(PipelineSpec(filter="central", solver="quadprog")).safety_filter.solver == "quadprog"
+    assert build_pipeline(PipelineSpec(filter="decentral")).safety_filter.name == "decentral"
+
+
+@pytest.mark.parametrize("filt", ["central", "decentral"])
+def test_closed_loop_without_projection_keeps_every_barrier_exactly(filt):
+    """Nominal plant, no projection: h_{k+1} >= (1 - gamma) h_k at every recorded step."""
+    world = build_world([paper_scenario()] + [random_scenario(s) for s in (2, 11)])
+    pipe = build_pipeline(PipelineSpec(filter=filt, projection="off"))
+    roll = simulate(world, pipe, horizon=120)
+    p = roll.poses
+    h = np.stack([_flat(barrier_values(p[:, k], world, PARAMS)) for k in range(p.shape[1])], axis=1)
+    assert (h >= 0).all()
+    assert np.all(h[:, 1:] >= (1 - PARAMS.gamma) * h[:, :-1] - 1e-9)
+    assert roll.collisions.sum() == 0 and roll.safety_violations.sum() == 0
+    assert roll.filter_fallbacks.sum() == 0
+
+
+def test_closed_loop_safe_default_has_no_collisions_where_the_unfiltered_law_collides():
+    world = build_world([paper_scenario()] + [random_scenario(s) for s in (2, 11)])
+    base = simulate(world, build_pipeline(PipelineSpec()), record=False, horizon=250)
+    safe = simulate(world, build_pipeline(PipelineSpec(filter="central", projection="safe-state")), record=False,
+                    horizon=250)
+    assert base.collisions.sum() > 0 and base.safety_violations.sum() > 0
+    assert safe.collisions.sum() == 0 and safe.safety_violations.sum() == 0
+    assert safe.success[0]  # the paper preset is still solved
+
+
+def test_filter_runs_in_a_pipeline_with_a_corrector():
+    from formctl.correctors import RandomResidual
+    from formctl.safety.gate import ResidualGate
+    from formctl.safety.projection import SafeKabschProjection
+
+    world = build_world([paper_scenario()])
+    pipe = Pipeline(guidance=build_pipeline(PipelineSpec()).guidance, corrector=RandomResidual(1.0, seed=3),
+                    gate=ResidualGate(), safety_filter=make_central_filter(), projection=SafeKabschProjection())
+    roll = simulate(world, pipe, record=False, horizon=150)
+    assert roll.collisions.sum() == 0 and roll.safety_violations.sum() == 0
