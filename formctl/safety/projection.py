@@ -42,7 +42,7 @@ def _check_alpha(alpha: float) -> float:
 def _limit(h: np.ndarray, slope: np.ndarray, share: float) -> np.ndarray:
     """Largest fraction ``t`` in [0, 1] with ``share * max(h, 0) + t * slope >= 0`` (slope: ``grad h . d``)."""
     room = share * np.maximum(h, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t = np.where(slope < 0.0, room / -slope, np.inf)
     return np.clip(np.nan_to_num(t, nan=0.0, posinf=1.0), 0.0, 1.0)
 
