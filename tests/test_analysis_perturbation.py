@@ -139,3 +139,15 @@ def test_deviation_sweep_gate_none_has_unit_lambda(world):
 def test_deviation_sweep_refuses_bad_input(world, kw):
     with pytest.raises(ConfigError):
         deviation_sweep(world, build_pipeline(PipelineSpec()), **kw)
+
+
+def test_where_outside_reports_exit_points(world):
+    sw = deviation_sweep(world, build_pipeline(PipelineSpec()), bounds=(0.02, 0.1, 1.0), draws=2, horizon=200)
+    assert sw.dev_t.shape == (3, 3, 2, 201)
+    np.testing.assert_allclose(sw.dev_t.max(-1), sw.max_dev)
+    assert np.all(sw.dev_t[..., 0] == 0.0)  # same start state
+    w = sw.where_outside()
+    n_out = len(sw.outside())
+    assert w["count"] == n_out
+    if n_out:
+        assert 0.2 <= w["median_lambda"] <= 1.0 and 0.0 <= w["near_obstacle"] <= 1.0

@@ -226,6 +226,11 @@ class DeviationSweep:
         One per bound.
     gate : str
         ``min-rule`` or ``none``.
+    dev_t, clearance_t, goal_t : ndarray, shape (K, E, D, H+1)
+        Per step: largest robot deviation, smallest obstacle clearance (m, ``inf`` without
+        obstacles) and mean centroid-to-goal distance of the perturbed run (m).
+    lam_t : ndarray, shape (K, E, D, H)
+        Mean gate value over robots per step (0 after the episode's end).
     """
 
     bounds: np.ndarray
@@ -238,6 +243,10 @@ class DeviationSweep:
     base_success: np.ndarray
     eq9: list[Eq9Check] = field(default_factory=list)
     gate: str = "min-rule"
+    dev_t: np.ndarray | None = None
+    lam_t: np.ndarray | None = None
+    clearance_t: np.ndarray | None = None
+    goal_t: np.ndarray | None = None
 
     def gains(self, small: float = 0.25) -> dict[str, dict[str, float]]:
         """Gains from beta to the worst case (over episodes and draws) of each figure.
@@ -278,6 +287,36 @@ class DeviationSweep:
              "mean_lambda": float(self.mean_lambda[i, j, d])}
             for i, j, d in idx
         ]
+
+    def where_outside(self, small: float = 0.25, slack: float = 2.0, lambda_min: float = 0.2) -> dict[str, float]:
+        """Where the runs outside the linear regime first leave ``slack * typical_gain * beta``.
+
+        Returns the count, and at the first step outside: the median gate value, the fraction
+        of those steps with the gate at its floor, the median smallest obstacle clearance and
+        mean goal distance (m), the fraction within 2.5 m of an obstacle margin, and for
+        comparison that fraction over all active steps of all runs.
+        """
+        if self.dev_t is None:
+            raise ConfigError("where_outside: the sweep holds no per-step series")
+        lim = slack * self.typical_gain(small) * self.bounds
+        lam, clear, goal = [], [], []
+        for i, j, d in np.argwhere(self.max_dev > lim[:, None, None] + 1e-12):
+            k = int(np.argmax(self.dev_t[i, j, d] > lim[i] + 1e-12))
+            kk = min(max(k - 1, 0), self.lam_t.shape[-1] - 1)
+            lam.append(self.lam_t[i, j, d, kk])
+            clear.append(self.clearance_t[i, j, d, k])
+            goal.append(self.goal_t[i, j, d, k])
+        if not lam:
+            return {"count": 0}
+        lam_a, clear_a = np.asarray(lam), np.asarray(clear)
+        active = self.lam_t > 0  # the gate is >= lambda_min > 0 on every step before an episode ends
+        return {
+            "count": len(lam), "median_lambda": float(np.median(lam_a)),
+            "at_floor": float((lam_a <= lambda_min + 1e-9).mean()),
+            "median_clearance": float(np.median(clear_a)), "near_obstacle": float((clear_a < 2.5).mean()),
+            "near_obstacle_all_steps": float((self.clearance_t[..., :-1][active] < 2.5).mean()),
+            "median_goal_distance": float(np.median(goal)),
+        }
 
     def rows(self, small: float = 0.25, slack: float = 2.0) -> list[dict[str, float]]:
         """One summary row per bound (for tables)."""
@@ -364,6 +403,9 @@ def deviation_sweep(
     shapes = (len(bounds_arr), e, draws)
     max_dev, goal_g, form_g, mean_lam = (np.zeros(shapes) for _ in range(4))
     succ = np.zeros(shapes, bool)
+    h = world.horizon if horizon is None else int(horizon)
+    dev_t, clear_t, goal_t = (np.zeros(shapes + (h + 1,)) for _ in range(3))
+    lam_t = np.zeros(shapes + (h,))
     checks = []
     for i, beta in enumerate(bounds_arr):
         pipe = replace(base_pipe, corrector=RandomResidual(float(beta), seed=seed + i), gate=g)
@@ -372,8 +414,19 @@ def deviation_sweep(
         length = max(roll.poses.shape[1], base.poses.shape[1])
         pp = _pad(roll.poses, length).reshape(draws, e, length, -1, 3)
         pb = _pad(base.poses, length)[None]
-        dev = np.linalg.norm(pp[..., :2] - pb[..., :2], axis=-1).max(axis=(-1, -2))
-        max_dev[i] = dev.T
+        dev_series = np.linalg.norm(pp[..., :2] - pb[..., :2], axis=-1).max(axis=-1)  # (D, E, length)
+        max_dev[i] = dev_series.max(-1).T
+        dev_t[i] = _pad(dev_series.reshape(draws * e, length, 1, 1), h + 1)[..., 0, 0].reshape(draws, e, -1).transpose(1, 0, 2)
+        full = _pad(roll.poses, h + 1)
+        if big.obstacles.shape[1]:
+            od = np.linalg.norm(full[:, :, :, None, :2] - big.obstacles[:, None, None, :, :2], axis=-1)
+            cl = (od - big.obstacles[:, None, None, :, 2] - big.d_safe).min(axis=(-1, -2))
+        else:
+            cl = np.full(full.shape[:2], np.inf)
+        clear_t[i] = cl.reshape(draws, e, -1).transpose(1, 0, 2)
+        gdt = goal_distances(full.reshape(-1, full.shape[2], 3), fs,
+                             np.repeat(big.goals, h + 1, axis=0)).mean(-1).reshape(draws, e, -1)
+        goal_t[i] = gdt.transpose(1, 0, 2)
         at = pp[:, np.arange(e), k_base]  # (D, E, N, 3) at the guidance loop's final step
         gd = goal_distances(at.reshape(draws * e, -1, 3), fs, np.tile(world.goals, (draws, 1, 1))).mean(-1)
         gd0 = goal_distances(pb[0, np.arange(e), k_base], fs, world.goals).mean(-1)
@@ -384,7 +437,10 @@ def deviation_sweep(
         active = (np.arange(t)[None] < roll.steps[:, None])[..., None]
         lam_mean = (roll.stages["lam"] * active).sum((1, 2)) / np.maximum(active.sum((1, 2)) * fs.n_robots, 1)
         mean_lam[i] = lam_mean.reshape(draws, e).T
+        lam_steps = (roll.stages["lam"] * active).mean(-1)  # (B, t)
+        lam_t[i, ..., :t] = lam_steps.reshape(draws, e, t).transpose(1, 0, 2)
     return DeviationSweep(
         bounds=bounds_arr, draws=draws, max_dev=max_dev, goal_growth=goal_g, form_growth=form_g,
         success=succ, mean_lambda=mean_lam, base_success=base.success, eq9=checks, gate=gate,
+        dev_t=dev_t, lam_t=lam_t, clearance_t=clear_t, goal_t=goal_t,
     )

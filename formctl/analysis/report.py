@@ -156,6 +156,7 @@ def _sweep_section(out: Path, settings: ReproduceSettings, spec: PipelineSpec) -
         res["gains"][gate] = sw.gains()
         res["typical_gain"][gate] = sw.typical_gain()
         outside = sw.outside()
+        res.setdefault("where", {})[gate] = sw.where_outside(lambda_min=spec.lambda_min)
         res["outside"][gate] = {
             "count": len(outside), "runs": sw.max_dev.size,
             "failed": sum(1 for o in outside if not o["success"]),
@@ -421,6 +422,16 @@ def _report_markdown(rows, verdicts, pert, lin, figs, fig1_note, timing, total, 
                  f"{_fmt(pert['typical_gain'][gate], 2)} | {_fmt(1000 * g['form_growth']['fit'], 2)} | "
                  f"{o['count']} / {o['runs']} | {o['failed']} | {_fmt(o['mean_lambda_outside'], 2)} / "
                  f"{_fmt(o['mean_lambda_inside'], 2)} |")
+    L.append("\nWhere the runs outside leave the linear regime (first step beyond 2x the typical gain x beta):\n")
+    L.append("| gate | exits | median lambda | gate at floor | median obstacle clearance m | within 2.5 m of a margin "
+             "(all steps) | median goal distance m |\n|---|---|---|---|---|---|---|")
+    for gate, w in pert.get("where", {}).items():
+        if not w.get("count"):
+            L.append(f"| {gate} | 0 | - | - | - | - | - |")
+            continue
+        L.append(f"| {gate} | {w['count']} | {w['median_lambda']:.2f} | {100 * w['at_floor']:.0f} % | "
+                 f"{w['median_clearance']:.2f} | {100 * w['near_obstacle']:.0f} % ({100 * w['near_obstacle_all_steps']:.0f} %) | "
+                 f"{w['median_goal_distance']:.2f} |")
     L.append(f"\n![deviation]({figs['deviation']})\n")
 
     L.append("## Closed-loop linear analysis (casadi + python-control)\n")
