@@ -110,15 +110,15 @@ def test_bad_parameters_are_refused():
         SafeKabschProjection(1.5)
     with pytest.raises(ConfigError, match="alpha"):
         make_control_projection(-0.1)
-    with pytest.raises(ConfigError, match="k_lateral"):
-        make_control_projection(0.8, k_lateral=-1.0)
+    with pytest.raises(ConfigError, match="lookahead"):
+        make_control_projection(0.8, lookahead=0.0)
 
 
 def test_control_term_closed_form():
     world = build_world([paper_scenario()])
     poses = world.start.copy()
     u = np.full((1, world.n_robots, 2), 0.3)
-    term = KabschControlTerm(alpha=0.8, k_lateral=4.0)
+    term = KabschControlTerm(alpha=0.8, lookahead=0.25)
     np.testing.assert_allclose(term.apply(poses, u, world), u, atol=1e-12)  # on its slots: untouched
     # move robot 0 forward along its heading by 0.1 m (rest of the triangle fixed)
     th = poses[0, 0, 2]
@@ -130,7 +130,7 @@ def test_control_term_closed_form():
     cross = d @ [-np.sin(th), np.cos(th)]
     out = term.apply(moved, u, world)
     assert out[0, 0, 0] == pytest.approx(0.3 + 0.8 / world.dt * along)
-    assert out[0, 0, 1] == pytest.approx(0.3 + 4.0 * cross)
+    assert out[0, 0, 1] == pytest.approx(0.3 + 0.8 / world.dt * cross / 0.25)
     assert along < 0  # it is ahead of its slot, so it slows down
 
 

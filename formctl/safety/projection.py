@@ -111,27 +111,29 @@ class KabschControlTerm:
     """Formation keeping as a control term (a `ControlTerm`): no state jump.
 
     With ``d = s_i - p_i`` the robot's offset from its Kabsch slot, split along its heading
-    ``e`` and normal ``n``, the term adds ``(alpha / dt) d.e`` to the speed (so one step covers
-    the fraction alpha of the along-track offset, as the state projection would) and
-    ``k_lateral (d.n) sign(v)`` to the heading rate (turning toward the slot in the direction of
-    travel; a unicycle cannot move sideways).
+    ``e`` and normal ``n``, the term steers the point ``lookahead`` ahead of the robot toward
+    the slot at rate ``k = alpha / dt`` (so one step covers the fraction alpha of the offset,
+    as the state projection would): ``v += k d.e`` and ``omega += k (d.n) / lookahead``, the
+    inverse of the look-ahead point's input matrix ``[[e, lookahead n]]``. The heading-rate
+    term changes sign when the robot reverses, so it always turns toward the slot in the
+    direction of travel (without that, reversing robots turned away; measured in docs/safety.md).
 
     Parameters
     ----------
     alpha : float
         In [0, 1] (paper: 0.8).
-    k_lateral : float
-        Heading-rate gain on the cross-track offset, rad/s per metre.
+    lookahead : float
+        Distance of the steered point ahead of the robot, metres (> 0).
     """
 
     alpha: float = 0.8
-    k_lateral: float = 4.0
+    lookahead: float = 0.25
     name: str = "control"
 
     def __post_init__(self) -> None:
         _check_alpha(self.alpha)
-        if not (np.isfinite(self.k_lateral) and self.k_lateral >= 0.0):
-            raise ConfigError(f"k_lateral: must be a finite number >= 0 (rad/s per m), got {self.k_lateral}")
+        if not (np.isfinite(self.lookahead) and self.lookahead > 0.0):
+            raise ConfigError(f"lookahead: must be a finite number > 0 (metres), got {self.lookahead}")
 
     def apply(self, poses: np.ndarray, controls: np.ndarray, world: World) -> np.ndarray:
         """Controls ``(B, N, 2)`` with the formation-keeping term added (not yet clipped)."""
@@ -141,21 +143,21 @@ class KabschControlTerm:
         c, s = np.cos(th), np.sin(th)
         along = d[..., 0] * c + d[..., 1] * s
         cross = -d[..., 0] * s + d[..., 1] * c
+        k = self.alpha / world.dt
         out = np.array(controls, dtype=float, copy=True)
-        out[..., V] += self.alpha / world.dt * along
-        out[..., OMEGA] += self.k_lateral * cross * np.where(out[..., V] < 0.0, -1.0, 1.0)
+        out[..., V] += k * along
+        out[..., OMEGA] += k * cross / self.lookahead * np.where(out[..., V] < 0.0, -1.0, 1.0)
         return out
 
 
-def make_control_projection(alpha: float = 0.8, k_lateral: float = 4.0) -> KabschControlTerm:
+def make_control_projection(alpha: float = 0.8, lookahead: float = 0.25) -> KabschControlTerm:
     """The ``control`` projection mode: Kabsch slots as a formation-keeping control term.
 
     Parameters
     ----------
     alpha : float
         In [0, 1].
-    k_lateral : float
-        rad/s per metre of cross-track offset.
+    lookahead : float
+        Metres ahead of the robot of the point steered to the slot.
     """
-    return KabschControlTerm(alpha=alpha, k_lateral=k_lateral)
-
+    return KabschControlTerm(alpha=alpha, lookahead=lookahead)
