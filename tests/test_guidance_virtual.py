@@ -124,3 +124,11 @@ def test_control_projection_keeps_unicycle_and_formation():
         unicycle_step(roll.poses[0, :k], roll.controls[0, :k], world.dt)[..., :2], roll.poses[0, 1 : k + 1, ..., :2],
         atol=1e-12,
     )
+
+
+def test_guidance_package_does_not_import_casadi():
+    import subprocess
+    import sys
+
+    code = "import sys, formctl.guidance; assert 'casadi' not in sys.modules and 'control' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -83,6 +83,9 @@ class NmpcGains:
     yield_zone, yield_retreat, yield_goal_radius : float
         A formation within ``d_group + yield_zone`` of a higher-priority one that is farther
         than ``yield_goal_radius`` from its goal aims ``yield_retreat`` back along its path, m.
+    park_clearance : float
+        A body within half the goal radius of its goal, at rest, with no other formation
+        within ``d_group + park_clearance`` (m), is not re-solved (it stays parked).
     stall_speed, stall_gap : float
         A body whose planned speed is below ``stall_speed`` (m/s) while its mid-horizon
         reference is farther than ``stall_gap`` (m) turns to face that reference.
@@ -116,6 +119,7 @@ class NmpcGains:
     yield_zone: float = 0.5
     yield_retreat: float = 1.5
     yield_goal_radius: float = 0.5
+    park_clearance: float = 1.0
     stall_speed: float = 0.05
     stall_gap: float = 0.3
     heading_gain: float = 0.5
@@ -366,8 +370,20 @@ class NmpcGuidance:
         new_plans = state.plans.copy()
         new_pred = state.predicted.copy()
         age = state.age + 1
+        # A body parked on its goal with no formation near needs no solve: it stays put.
+        near = dist + np.where(np.eye(m_n, dtype=bool), np.inf, 0.0) < world.d_group + g.park_clearance
+        parked = (
+            (np.linalg.norm(c - world.goals, axis=-1) < 0.5 * world.goal_radius)
+            & (np.abs(state.plans[..., 0, 0]) < 1e-2) & (state.age == 0) & ~near.any(-1)
+        )
         for b in range(b_n):  # one NLP per environment and formation is inherent to NMPC
             for m in range(m_n):
+                if parked[b, m]:
+                    new_plans[b, m] = 0.0
+                    new_pred[b, m] = c[b, m]
+                    age[b, m] = 0
+                    state.warm[b][m] = None
+                    continue
                 z0 = np.array([c[b, m, 0], c[b, m, 1], heading[b, m]])
                 o = np.column_stack([obs[b, :, :2], obs[b, :, 2] + inflate[0, m, 0]])
                 others = np.delete(pred[b], m, axis=0)[:, :h]
