@@ -160,3 +160,24 @@ def test_linearize_refuses_bad_input():
         linearize(template("square", 0.3))
     with pytest.raises(ConfigError, match="steps"):
         peak_gain(control.ss([[0.5]], [[1.0]], [[1.0]], [[0.0]], DT), 0)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.8])
+def test_casadi_jacobians_equal_finite_differences_of_the_real_pipeline(alpha):
+    import casadi as ca
+
+    from formctl.analysis.linear import closed_loop_map, model_summary, pipeline_model, pipeline_step_jacobians
+
+    world = _free_world("square", start=(-5.0, 0.5), goal=(6.0, -1.0))
+    pipe = Pipeline(guidance=PotentialFieldGuidance(), projection=KabschProjection(alpha) if alpha else None)
+    a, b, x_ref = pipeline_step_jacobians(world, pipe, warmup=3)
+    f = closed_loop_map(world.formations.offsets, world.goals[0, 0], alpha=alpha)
+    x, w = ca.SX.sym("x", x_ref.size), ca.SX.sym("w", 8)
+    a_cas = np.array(ca.Function("A", [x, w], [ca.jacobian(f(x, w), x)])(x_ref, np.zeros(8)))
+    b_cas = np.array(ca.Function("B", [x, w], [ca.jacobian(f(x, w), w)])(x_ref, np.zeros(8)))
+    np.testing.assert_allclose(a, a_cas, atol=1e-7)
+    np.testing.assert_allclose(b, b_cas, atol=1e-7)
+    summary = model_summary(pipeline_model(world, pipe, warmup=3), 1)
+    assert summary["unstable"] == 0
+    if alpha:
+        assert summary["shape_hinf"] == pytest.approx((1 - alpha) * DT * 1.4 / alpha, rel=1e-5)

@@ -42,6 +42,9 @@ __all__ = [
     "linear_report",
     "minimal",
     "compare_nonlinear",
+    "pipeline_step_jacobians",
+    "pipeline_model",
+    "model_summary",
 ]
 
 
@@ -445,3 +448,136 @@ def linear_report(
             }
         out[point] = entry
     return out
+
+
+# --------------------------------------------------------------------------- any pipeline, by finite differences
+
+
+def pipeline_step_jacobians(
+    world: World, pipeline: Any, *, warmup: int = 0, eps: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Jacobians of one closed-loop step of any `Pipeline` (central differences of the real code).
+
+    The step is guidance (its internal state held at the reference's), control terms, safety
+    filter, clip, the plant without disturbance and the projection, with a residual ``w`` in
+    units of ``(v_max, omega_max)`` added to the guidance command. The reference is
+    environment 0 of ``world`` after ``warmup`` unperturbed steps.
+
+    Parameters
+    ----------
+    world : World
+        Environment 0 is used.
+    pipeline : Pipeline
+        Its corrector and gate are ignored (``w`` takes their place).
+    warmup : int
+        Unperturbed steps before the linearisation point (steady cruise for laws that ramp up).
+    eps : float
+        Difference step (m, rad and bound units).
+
+    Returns
+    -------
+    (A, B, x_ref) : ndarray (3N, 3N), ndarray (3N, 2N), ndarray (3N,)
+        With ``x`` stacked ``[x_i, y_i, theta_i]`` and ``w`` stacked ``[v_i, omega_i]``.
+    """
+    from formctl.dynamics import clip_controls, unicycle_step
+
+    n = world.n_robots
+    nx, nw = 3 * n, 2 * n
+    batch = 1 + 2 * (nx + nw)
+    wb = world.take(np.zeros(batch, dtype=int))
+    poses = np.array(wb.start, dtype=float)
+    gstate = pipeline.guidance.reset(wb, poses)
+
+    def step(p: np.ndarray, w: np.ndarray, state: Any) -> tuple[np.ndarray, Any]:
+        u, state = pipeline.guidance.command(p, wb, state)
+        u = u + w.reshape(batch, n, 2) * wb.bounds
+        for term in pipeline.control_terms:
+            u = term.apply(p, u, wb)
+        if pipeline.safety_filter is not None:
+            u = pipeline.safety_filter.filter(p, u, wb).controls
+        nxt = unicycle_step(p, clip_controls(u, wb.v_max, wb.omega_max), wb.dt)
+        if pipeline.projection is not None:
+            nxt = pipeline.projection.project(nxt, wb)
+        return nxt, state
+
+    zeros = np.zeros((batch, nw))
+    for _ in range(int(warmup)):
+        poses, gstate = step(poses, zeros, gstate)
+    x_ref = poses[0].ravel().copy()
+    dx = np.zeros((batch, nx))
+    dw = np.zeros((batch, nw))
+    idx = np.arange(nx)
+    dx[1 + idx, idx], dx[1 + nx + idx, idx] = eps, -eps
+    jdx = np.arange(nw)
+    dw[1 + 2 * nx + jdx, jdx], dw[1 + 2 * nx + nw + jdx, jdx] = eps, -eps
+    nxt, _ = step(poses + dx.reshape(batch, n, 3), dw, gstate)
+    flat = nxt.reshape(batch, nx)
+
+    def diff(plus: np.ndarray, minus: np.ndarray) -> np.ndarray:
+        d = plus - minus
+        d[:, 2::3] = (d[:, 2::3] + np.pi) % (2 * np.pi) - np.pi  # headings wrap
+        return (d / (2 * eps)).T
+
+    a = diff(flat[1 : 1 + nx], flat[1 + nx : 1 + 2 * nx])
+    b = diff(flat[1 + 2 * nx : 1 + 2 * nx + nw], flat[1 + 2 * nx + nw :])
+    return a, b, x_ref
+
+
+def _outputs_np(x: np.ndarray, world: World) -> np.ndarray:
+    """Centroids ``(2M)`` then offsets from the Kabsch slots ``(2N)`` of stacked poses ``(3N,)``."""
+    from formctl.kabsch import kabsch_align
+
+    p = x.reshape(1, -1, 3)
+    fit = kabsch_align(p, world.formations)
+    return np.concatenate([fit.centroid[0].ravel(), (p[0, :, :2] - fit.slots[0]).ravel()])
+
+
+def pipeline_model(world: World, pipeline: Any, *, warmup: int = 0, eps: float = 1e-6) -> control.StateSpace:
+    """A discrete `control.StateSpace` of any pipeline about environment 0 of ``world``.
+
+    ``A, B`` from `pipeline_step_jacobians`; outputs are every formation centroid (x, y) then
+    every robot's offset from its Kabsch slot (the shape error), linearised numerically.
+
+    Parameters
+    ----------
+    world : World
+    pipeline : Pipeline
+    warmup : int
+        Unperturbed steps before the linearisation point.
+    eps : float
+        Difference step.
+
+    Returns
+    -------
+    control.StateSpace
+        Inputs ``2N`` (residual, bound units), outputs ``2M + 2N``.
+    """
+    a, b, x_ref = pipeline_step_jacobians(world, pipeline, warmup=warmup, eps=eps)
+    nx = x_ref.size
+    c = np.empty((_outputs_np(x_ref, world).size, nx))
+    for j in range(nx):
+        d = np.zeros(nx)
+        d[j] = eps
+        c[:, j] = (_outputs_np(x_ref + d, world) - _outputs_np(x_ref - d, world)) / (2 * eps)
+    return control.ss(a, b, c, np.zeros((c.shape[0], b.shape[1])), world.dt)
+
+
+def model_summary(sys: control.StateSpace, n_formations: int, steps: int = 40) -> dict[str, Any]:
+    """Spectral facts and gains of a `pipeline_model`: marginal poles, slowest stable |z|, shape and centroid gains."""
+    poles = sys.poles()
+    mag = np.abs(poles)
+    stable = mag[mag < 1 - 1e-6]
+    rows_c = list(range(2 * n_formations))
+    rows_s = list(range(2 * n_formations, sys.noutputs))
+    peak = peak_gain(sys, steps)
+    rms = rms_gain(sys, steps)
+    return {
+        "marginal": int((mag >= 1 - 1e-6).sum()),
+        "unstable": int((mag > 1 + 1e-6).sum()),
+        "slowest_stable": float(stable.max()) if stable.size else None,
+        "centroid_peak": float(peak[rows_c].max()),
+        "shape_peak": float(peak[rows_s].max()),
+        "shape_rms": float(np.sqrt((rms[rows_s] ** 2).sum())),
+        "shape_hinf": hinf_gain(_sub(sys, rows_s)),
+        "centroid_hinf": hinf_gain(_sub(sys, rows_c)),
+    }

@@ -293,8 +293,8 @@ class DeviationSweep:
 
         Returns the count, and at the first step outside: the median gate value, the fraction
         of those steps with the gate at its floor, the median smallest obstacle clearance and
-        mean goal distance (m), the fraction within 2.5 m of an obstacle margin, and for
-        comparison that fraction over all active steps of all runs.
+        mean goal distance (m), the fraction within 1 m of an obstacle margin, and for
+        comparison the median clearance and that fraction over all active steps of all runs.
         """
         if self.dev_t is None:
             raise ConfigError("where_outside: the sweep holds no per-step series")
@@ -313,8 +313,10 @@ class DeviationSweep:
         return {
             "count": len(lam), "median_lambda": float(np.median(lam_a)),
             "at_floor": float((lam_a <= lambda_min + 1e-9).mean()),
-            "median_clearance": float(np.median(clear_a)), "near_obstacle": float((clear_a < 2.5).mean()),
-            "near_obstacle_all_steps": float((self.clearance_t[..., :-1][active] < 2.5).mean()),
+            "median_clearance": float(np.median(clear_a)),
+            "median_clearance_all_steps": float(np.median(self.clearance_t[..., :-1][active])),
+            "near_obstacle": float((clear_a < 1.0).mean()),
+            "near_obstacle_all_steps": float((self.clearance_t[..., :-1][active] < 1.0).mean()),
             "median_goal_distance": float(np.median(goal)),
         }
 

@@ -184,6 +184,25 @@ def _linear_section(out: Path, settings: ReproduceSettings) -> dict[str, Any]:
         res["report"][shape]["poles_goal"] = [
             [float(z.real), float(z.imag)] for z in linearize(offsets, point="goal").sys.poles()
         ]
+    # Every registered guidance law, linearised numerically through the real code (square, free space).
+    from formctl.analysis.linear import model_summary, pipeline_model
+    from formctl.registry import names
+    from formctl.scenario import ScenarioConfig, build_world
+
+    world = build_world(ScenarioConfig(formations=(FormationSpec(start=(-5.0, 0.0), goal=(5.0, 0.0), shape="square",
+                                                                 heading=0.0),)))
+    res["laws"] = {}
+    for law in names("guidance"):
+        spec = PipelineSpec(guidance=law)
+        why = available(spec)
+        if why:
+            res["laws"][law] = {"skipped": why}
+            continue
+        try:
+            sysm = pipeline_model(world, build_pipeline(spec), warmup=5)
+            res["laws"][law] = model_summary(sysm, 1, steps=settings.linear_steps)
+        except Exception as exc:  # noqa: BLE001 - a law that cannot be differentiated is reported, not fatal
+            res["laws"][law] = {"skipped": f"{type(exc).__name__}: {exc}"}
     atomic_write_text(out / "linear.json", json.dumps(res, indent=2) + "\n")
     return res
 
@@ -423,14 +442,15 @@ def _report_markdown(rows, verdicts, pert, lin, figs, fig1_note, timing, total, 
                  f"{o['count']} / {o['runs']} | {o['failed']} | {_fmt(o['mean_lambda_outside'], 2)} / "
                  f"{_fmt(o['mean_lambda_inside'], 2)} |")
     L.append("\nWhere the runs outside leave the linear regime (first step beyond 2x the typical gain x beta):\n")
-    L.append("| gate | exits | median lambda | gate at floor | median obstacle clearance m | within 2.5 m of a margin "
-             "(all steps) | median goal distance m |\n|---|---|---|---|---|---|---|")
+    L.append("| gate | exits | median lambda | gate at floor | median obstacle clearance m (all steps) | within 1 m of a "
+             "margin (all steps) | median goal distance m |\n|---|---|---|---|---|---|---|")
     for gate, w in pert.get("where", {}).items():
         if not w.get("count"):
             L.append(f"| {gate} | 0 | - | - | - | - | - |")
             continue
         L.append(f"| {gate} | {w['count']} | {w['median_lambda']:.2f} | {100 * w['at_floor']:.0f} % | "
-                 f"{w['median_clearance']:.2f} | {100 * w['near_obstacle']:.0f} % ({100 * w['near_obstacle_all_steps']:.0f} %) | "
+                 f"{w['median_clearance']:.2f} ({w['median_clearance_all_steps']:.2f}) | {100 * w['near_obstacle']:.0f} % "
+                 f"({100 * w['near_obstacle_all_steps']:.0f} %) | "
                  f"{w['median_goal_distance']:.2f} |")
     L.append(f"\n![deviation]({figs['deviation']})\n")
 
@@ -466,5 +486,17 @@ def _report_markdown(rows, verdicts, pert, lin, figs, fig1_note, timing, total, 
              + ", ".join(f"{s} {1000 * p:.1f} mm" for s, p in pred.items())
              + f"; the deviation sweep (all formations, obstacles, lambda = 1) measured a worst-case formation-error "
                f"growth of {_fmt(1000 * fg if fg is not None else None, 1)} mm per unit beta.\n")
-    L.append(f"![poles]({figs['poles']})\n")
+    L.append("\nEvery registered guidance law linearised numerically through the real code (central differences of "
+             "one pipeline step: guidance with its state held at the reference, clip, unicycle, Kabsch projection), "
+             f"square formation in free space after 5 steps, gains over {settings.linear_steps} steps:\n")
+    L.append("| guidance | marginal poles | unstable | slowest stable abs(z) | shape peak / rms / Hinf | centroid peak / Hinf |"
+             "\n|---|---|---|---|---|---|")
+    for law, m in lin.get("laws", {}).items():
+        if "skipped" in m:
+            L.append(f"| {law} | skipped: {m['skipped']} | | | | |")
+            continue
+        L.append(f"| {law} | {m['marginal']} | {m['unstable']} | {_fmt(m['slowest_stable'], 4)} | "
+                 f"{_fmt(m['shape_peak'])} / {_fmt(m['shape_rms'])} / {_fmt(m['shape_hinf'])} | "
+                 f"{_fmt(m['centroid_peak'])} / {_fmt(m['centroid_hinf'])} |")
+    L.append(f"\n![poles]({figs['poles']})\n")
     return "\n".join(L) + "\n"
