@@ -87,7 +87,8 @@ def test_verdicts_follow_the_numbers():
         _row("guidance-only", [1] * 27 + [0] * 3, [0.03] * n),
     ]
     v = {x.claim.split(" (")[0]: x for x in ablation_verdicts(rows)}
-    assert v["Kabsch projection is critical"].verdict == "supported"
+    assert v["Kabsch projection is critical for the geometry"].verdict == "supported"
+    assert v["Kabsch projection is critical for safety"].verdict == "not supported"  # equal collisions
     assert v["Adaptive gate is essential"].verdict == "supported"
     assert v["Guidance alone is insufficient"].verdict == "not supported"
     assert v["TD3 outperforms DDPG"].verdict == "skipped"

@@ -158,15 +158,23 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
     def skipped(claim: str, *need: str) -> Verdict:
         return Verdict(claim, "skipped", f"needs rows: {', '.join(need)}")
 
-    claim = "Kabsch projection is critical (removing it multiplies formation error and collisions)"
+    claim = "Kabsch projection is critical for the geometry (removing it multiplies formation error)"
     nop = _find(rows, "no-projection", condition)
     if full and nop:
         fa, fb, p = compare(nop, full, "formation_error")
-        ca_, cb, pc = compare(nop, full, "collisions")
         ok = fa >= 2 * fb and p < alpha
         out.append(Verdict(claim, "supported" if ok else "not supported",
-                           f"form. err {fa:.4f} vs {fb:.4f} m (x{fa / max(fb, 1e-12):.1f}, p={p:.2g}); "
-                           f"collisions/ep {ca_:.1f} vs {cb:.1f} (p={pc:.2g})", p))
+                           f"form. err {fa:.4f} (no projection) vs {fb:.4f} m (full), x{fa / max(fb, 1e-12):.1f}, "
+                           f"Welch p={p:.2g}", p))
+    else:
+        out.append(skipped(claim, "full", "no-projection"))
+
+    claim = "Kabsch projection is critical for safety (removing it raises collisions)"
+    if full and nop:
+        ca_, cb, pc = compare(nop, full, "collisions")
+        ok = ca_ > cb and pc < alpha
+        out.append(Verdict(claim, "supported" if ok else "not supported",
+                           f"collisions/ep {ca_:.2f} (no projection) vs {cb:.2f} (full), Welch p={pc:.2g}", pc))
     else:
         out.append(skipped(claim, "full", "no-projection"))
 

@@ -24,7 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scenario", nargs="?", default="random", help="TOML path or preset (default: random)")
     add_episode_args(p)
     add_pipeline_args(p)
-    p.set_defaults(controller="residual-td3")
+    p.set_defaults(controller="residual-td3", episodes=50)
     p.add_argument("--seeds", type=int, nargs="+", default=None,
                    help="seed blocks: each runs --episodes episodes from that seed (default: --seed)")
     p.add_argument("--versus", default="residual-ddpg",
