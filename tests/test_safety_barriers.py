@@ -163,3 +163,25 @@ def test_params_validated():
         BarrierParams(gamma=0.0)
     with pytest.raises(ConfigError, match="buffer"):
         BarrierParams(buffer=-0.1)
+
+
+@given(st.integers(0, 10_000), st.booleans())
+def test_compiled_rows_equal_the_numpy_reference(seed, workspace):
+    from formctl.safety.cbf_qp import _central_kernel_rows, _interval, make_decentral_filter
+
+    world = build_world([paper_scenario(), random_scenario(3)])
+    params = BarrierParams(workspace=workspace)
+    poses = _random_poses(world, seed)
+    v = np.random.default_rng(seed).uniform(-1.4, 1.4, poses.shape[:2])
+    ref = central_rows(poses, world, params)
+    A, h, needed, margin = _central_kernel_rows(poses, v, world, params)
+    np.testing.assert_allclose(A, ref.A, atol=1e-14)
+    np.testing.assert_allclose(h, ref.h, atol=1e-12)
+    np.testing.assert_allclose(margin, np.einsum("brn,bn->br", ref.A, v) - ref.b, atol=1e-12)
+    np.testing.assert_array_equal(needed, -1.4 * np.abs(ref.A).sum(-1) < ref.b)
+    filt = make_decentral_filter(workspace=workspace)
+    out, feasible, _, _ = filt._kernel(poses, v, world)
+    d = decentral_rows(poses, world, params, filt.sensing_radius)
+    lo, hi, bad = _interval(d.A, d.b, world.v_max)
+    np.testing.assert_array_equal(feasible, (lo <= hi + 1e-6) & ~bad)
+    np.testing.assert_allclose(out, np.clip(v, lo, np.maximum(lo, hi)), atol=1e-12)

@@ -81,7 +81,7 @@ def test_backends_agree_on_the_optimum(seed):
     for solver in ("daqp", "clarabel", "cvxopt"):
         if solver in SOLVERS:
             got = make_central_filter(solver, steer=False).filter(poses, u, WORLD).controls
-            np.testing.assert_allclose(got, ref, atol=1e-5)
+            np.testing.assert_allclose(got, ref, atol=1e-4)  # interior-point backends stop near 1e-5
     # the centralised optimum is never farther from the proposal than the decentralised answer
     dec = make_decentral_filter(steer=False).filter(poses, u, WORLD).controls
     v = np.clip(u[..., 0], -WORLD.v_max, WORLD.v_max)

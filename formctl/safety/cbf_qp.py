@@ -36,18 +36,13 @@ from typing import Any
 
 import numpy as np
 
-from formctl.dynamics import OMEGA, THETA, V, check_finite, wrap_angle
+from formctl.dynamics import OMEGA, V, check_finite
 from formctl.errors import ConfigError, StateError
 from formctl.pipeline import FilterResult
+from formctl.safety._kernels import central_rows_kernel, decentral_interval_kernel, steer_kernel
 from formctl.safety.barriers import (
     BarrierParams,
-    BarrierRows,
-    central_rows,
     decentral_rows,
-    group_barrier,
-    obstacle_barrier,
-    pair_barrier,
-    workspace_barrier,
 )
 from formctl.safety.solvers import check_solver, solve_qp
 from formctl.scenario import World
@@ -90,7 +85,38 @@ def _box_needed(A: np.ndarray, b: np.ndarray, v_max: float) -> np.ndarray:
     return -v_max * np.abs(A).sum(-1) < b
 
 
-def _split(rows_h: np.ndarray) -> np.ndarray:
+def _kernel_constants(world: World, params: BarrierParams) -> tuple:
+    fs = world.formations
+    return (
+        np.ascontiguousarray(world.obstacles, dtype=float),
+        np.ascontiguousarray(fs.group, dtype=np.int64),
+        np.ascontiguousarray(fs.counts, dtype=float),
+        np.ascontiguousarray(world.workspace, dtype=float),
+    )
+
+
+def _central_kernel_rows(
+    poses: np.ndarray, v: np.ndarray, world: World, params: BarrierParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`central_rows` compiled: ``A (B, R, N)``, ``h (B, R)``, ``needed (B, R)``, ``A v - b (B, R)``."""
+    bsz, n = v.shape
+    m = world.formations.n_formations
+    r = n * (n - 1) // 2 + n * world.obstacles.shape[1] + m * (m - 1) // 2 + (4 * n if params.workspace else 0)
+    A = np.zeros((bsz, r, n))
+    h = np.empty((bsz, r))
+    needed = np.empty((bsz, r), dtype=np.bool_)
+    margin = np.empty((bsz, r))
+    obs, group, counts, ws = _kernel_constants(world, params)
+    central_rows_kernel(
+        np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]), np.ascontiguousarray(poses[..., 2]),
+        np.ascontiguousarray(v), obs, group, counts, ws, float(world.dt), params.gamma,
+        world.d_min + params.buffer, world.d_safe + params.buffer, world.d_group + params.buffer,
+        float(world.robot_radius), params.workspace, float(world.v_max), A, h, needed, margin,
+    )
+    return A, h, needed, margin
+
+
+def _fast_split(rows_h: np.ndarray) -> np.ndarray:
     """Rows already violated at the current state (they may take slack)."""
     return rows_h < 0.0
 
@@ -122,37 +148,34 @@ class CentralCbfFilter:
         """Certify ``controls (B, N, 2)`` at ``poses (B, N, 3)``; see the module docstring."""
         t0 = time.perf_counter()
         _check_inputs(poses, controls, world)
-        rows = central_rows(poses, world, self.params)
-        return self._filter_rows(rows, poses, controls, world, t0)
-
-    def _filter_rows(
-        self, rows: BarrierRows, poses: np.ndarray, controls: np.ndarray, world: World, t0: float
-    ) -> FilterResult:
-        A, b = rows.A, rows.b
         bsz, n = controls.shape[:2]
         vmax = world.v_max
         v = np.clip(controls[..., V], -vmax, vmax)
+        A, h, needed, margin = _central_kernel_rows(poses, v, world, self.params)
+        b = -self.params.gamma * h
         out = v.copy()
-        needed = _box_needed(A, b, vmax)
-        solved = (row_violation(A, b, v) <= 0.0).all(-1)
+        solved = margin.min(-1, initial=0.0) >= 0.0
         if self._warm is None or self._warm.shape != v.shape:
             self._warm = np.zeros_like(v)
         eye = np.eye(n)
         lb, ub = np.full(n, -vmax), np.full(n, vmax)
-        for e in np.flatnonzero(~solved):
+        touched = np.flatnonzero(~solved)
+        for e in touched:
             keep = needed[e]
-            Ae, be = A[e, keep], b[e, keep]
-            res = solve_qp(self.solver, eye, -v[e], -Ae, -be, lb, ub, initvals=self._warm[e])
+            res = solve_qp(self.solver, eye, -v[e], -A[e, keep], -b[e, keep], lb, ub, initvals=self._warm[e])
             if res.found:
                 x = np.clip(res.x, -vmax, vmax)
                 if (row_violation(A[e], b[e], x) <= TOL).all():
                     out[e], solved[e] = x, True
                     continue
-            out[e] = self._relaxed(A[e], b[e], rows.h[e], v[e], vmax)
-        self._warm = out.copy()
-        viol = row_violation(A, b, out)
-        active = ((np.abs(np.einsum("brn,bn->br", A, out) - b) <= TOL) & needed).sum(-1)
-        u = np.empty_like(controls, dtype=float)
+            out[e] = self._relaxed(A[e], b[e], h[e], v[e], vmax)
+        self._warm = out  # a fresh array every call
+        slack = np.zeros(bsz)
+        if touched.size:  # margins at the applied speeds, where they differ from the proposal
+            margin[touched] = np.einsum("brn,bn->br", A[touched], out[touched]) - b[touched]
+            slack[touched] = np.where(solved[touched], 0.0, np.maximum(-margin[touched], 0.0).sum(-1))
+        active = ((np.abs(margin) <= TOL) & needed).sum(-1)
+        u = np.empty(controls.shape)
         u[..., V] = out
         u[..., OMEGA] = np.clip(controls[..., OMEGA], -world.omega_max, world.omega_max)
         if self.steer:
@@ -161,7 +184,7 @@ class CentralCbfFilter:
             controls=u,
             solved=solved,
             fallback=~solved,
-            slack=np.where(solved, 0.0, viol.sum(-1)),
+            slack=slack,
             active=active,
             solve_time=time.perf_counter() - t0,
         )
@@ -169,7 +192,7 @@ class CentralCbfFilter:
     def _relaxed(self, A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, vmax: float) -> np.ndarray:
         """Slack-relaxed solve for one environment, else braking; returns ``v (N,)``."""
         n = len(v)
-        soft = _split(h)
+        soft = _fast_split(h)
         hard = ~soft & _box_needed(A, b, vmax)
         brake = np.zeros(n)
         worst_brake = row_violation(A, b, brake).max(initial=0.0)
@@ -228,23 +251,28 @@ class DecentralCbfFilter:
                 f"sensing_radius: {self.sensing_radius} m is below {self.reach(world):.3f} m, the distance within "
                 f"which a neighbour can violate a barrier in one step; the decentral guarantee would not hold"
             )
-        rows = decentral_rows(poses, world, self.params, self.sensing_radius)
-        A, b = rows.A, rows.b  # (B, N, R)
         vmax = world.v_max
         v = np.clip(controls[..., V], -vmax, vmax)
-        lo, hi, zero_bad = _interval(A, b, vmax)
-        feasible = (lo <= hi + TOL) & ~zero_bad
-        out = np.clip(v, lo, np.maximum(lo, hi))
-        if self.solver != "exact":
-            out, failed = self._qp(A, b, v, feasible, out, vmax)
-            feasible &= ~failed
-        bad = ~feasible | ((b - A * out[..., None]) > TOL).any(-1)
+        if self.solver == "exact":
+            out, feasible, active, short = self._kernel(poses, v, world)
+            bad = ~feasible | (short > TOL)
+            rows = None
+        else:
+            rows = decentral_rows(poses, world, self.params, self.sensing_radius)
+            A, b = rows.A, rows.b  # (B, N, R)
+            lo, hi, zero_bad = _interval(A, b, vmax)
+            feasible = (lo <= hi + TOL) & ~zero_bad
+            out, failed = self._qp(A, b, v, feasible, np.clip(v, lo, np.maximum(lo, hi)), vmax)
+            bad = ~feasible | failed | ((b - A * out[..., None]) > TOL).any(-1)
         if bad.any():
+            rows = decentral_rows(poses, world, self.params, self.sensing_radius) if rows is None else rows
+            A, b = rows.A, rows.b
             out[bad] = _relaxed_1d(A[bad], b[bad], rows.h[bad], v[bad], vmax)
-        viol = (b - A * out[..., None]).clip(min=0.0)
-        active = ((np.abs(A * out[..., None] - b) <= TOL) & (A != 0)).sum((-1, -2))
+        if rows is not None:
+            short = (b - A * out[..., None]).clip(min=0.0).sum(-1)
+            active = ((np.abs(A * out[..., None] - b) <= TOL) & (A != 0)).sum(-1)
         solved = ~bad.any(-1)
-        u = np.empty_like(controls, dtype=float)
+        u = np.empty(controls.shape)
         u[..., V] = out
         u[..., OMEGA] = np.clip(controls[..., OMEGA], -world.omega_max, world.omega_max)
         if self.steer:
@@ -253,10 +281,27 @@ class DecentralCbfFilter:
             controls=u,
             solved=solved,
             fallback=~solved,
-            slack=np.where(solved, 0.0, viol.sum((-1, -2))),
-            active=active,
+            slack=np.where(solved, 0.0, short.sum(-1)),
+            active=active.sum(-1),
             solve_time=time.perf_counter() - t0,
         )
+
+    def _kernel(self, poses: np.ndarray, v: np.ndarray, world: World) -> tuple[np.ndarray, ...]:
+        """Closed-form interval projection of every robot (compiled): speeds, feasible, active rows, shortfall."""
+        shape = v.shape
+        out, short = np.empty(shape), np.empty(shape)
+        feasible = np.empty(shape, dtype=np.bool_)
+        active = np.empty(shape, dtype=np.int64)
+        obs, group, counts, ws = _kernel_constants(world, self.params)
+        p = self.params
+        decentral_interval_kernel(
+            np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]),
+            np.ascontiguousarray(poses[..., 2]), np.ascontiguousarray(v), obs, group, counts, ws, float(world.dt),
+            p.gamma, world.d_min + p.buffer, world.d_safe + p.buffer, world.d_group + p.buffer,
+            float(world.robot_radius), p.workspace, float(world.v_max), float(self.sensing_radius), TOL,
+            out, feasible, active, short,
+        )
+        return out, feasible, active, short
 
     def _qp(self, A: np.ndarray, b: np.ndarray, v: np.ndarray, feasible: np.ndarray, out: np.ndarray,
             vmax: float) -> tuple[np.ndarray, np.ndarray]:
@@ -297,29 +342,16 @@ def steer_blocked(
     blocked = np.abs(v_out) < np.abs(v_prop) - 0.05 * world.v_max
     if not blocked.any():
         return omega
-    fs = world.formations
-    hp, gp = pair_barrier(poses, world.d_min + params.buffer)
-    ho, go = obstacle_barrier(poses, world.obstacles, world.d_safe + params.buffer)
-    hg, gg = group_barrier(poses, fs, world.d_group + params.buffer)
-    parts_h, parts_g = [hp, ho, hg[:, fs.group]], [gp, go, gg[:, fs.group]]
-    if params.workspace:
-        hw, gw = workspace_barrier(poses, world.workspace, world.robot_radius)
-        parts_h.append(hw)
-        parts_g.append(np.broadcast_to(gw, hw.shape + (2,)))
-    H = np.concatenate(parts_h, axis=-1)  # (B, N, K)
-    G = np.concatenate(parts_g, axis=-2)  # (B, N, K, 2)
-    th = poses[..., THETA]
     sign = np.where(v_prop < 0.0, -1.0, 1.0)
-    d = np.stack([np.cos(th), np.sin(th)], axis=-1) * sign[..., None]  # motion direction
-    opposing = np.isfinite(H) & ((G * d[:, :, None, :]).sum(-1) < 0.0)
-    k = np.where(opposing, H, np.inf).argmin(-1)
-    g = np.take_along_axis(G, k[..., None, None], axis=-2)[..., 0, :]  # (B, N, 2)
-    right = np.stack([-g[..., 1], g[..., 0]], axis=-1)  # clockwise of the inward normal -g
-    score = (right * d).sum(-1)
-    t = np.where((score >= -0.2)[..., None], right, -right) * sign[..., None]  # heading to hold
-    phi = np.arctan2(t[..., 1], t[..., 0])
-    turn = np.clip(wrap_angle(phi - th) / world.dt, -world.omega_max, world.omega_max)
-    return np.where(blocked & opposing.any(-1), turn, omega)
+    out = np.array(omega, dtype=float, copy=True)
+    obs, group, counts, ws = _kernel_constants(world, params)
+    steer_kernel(
+        np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]), np.ascontiguousarray(poses[..., 2]),
+        sign, obs, group, counts, ws, world.d_min + params.buffer, world.d_safe + params.buffer,
+        world.d_group + params.buffer, float(world.robot_radius), params.workspace, blocked, float(world.dt),
+        float(world.omega_max), out,
+    )
+    return out
 
 
 def _interval(A: np.ndarray, b: np.ndarray, vmax: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
