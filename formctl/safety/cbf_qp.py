@@ -85,6 +85,11 @@ def _box_needed(A: np.ndarray, b: np.ndarray, v_max: float) -> np.ndarray:
     return -v_max * np.abs(A).sum(-1) < b
 
 
+def _box(n: int, vmax: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Identity cost and speed bounds of an n-robot QP (fresh arrays: some backends need writable ones)."""
+    return np.eye(n), np.full(n, -vmax), np.full(n, vmax)
+
+
 def _kernel_constants(world: World, params: BarrierParams) -> tuple:
     fs = world.formations
     return (
@@ -132,6 +137,7 @@ class CentralCbfFilter:
     params : BarrierParams
     slack_penalty : float
         Weight of the squared slack in the relaxed problem (dimensionless per m^2).
+        (``qp_seconds`` accumulates the wall time spent inside the backend, for benchmarks.)
     steer : bool
         Turn robots the filter has slowed along the blocking barrier (`steer_blocked`);
         ``False`` gives the plain minimally invasive filter (heading rate only clipped).
@@ -142,6 +148,7 @@ class CentralCbfFilter:
     slack_penalty: float = 1e6
     steer: bool = True
     name: str = "central"
+    qp_seconds: float = field(default=0.0, init=False, repr=False)
     _warm: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def filter(self, poses: np.ndarray, controls: np.ndarray, world: World) -> FilterResult:
@@ -157,23 +164,24 @@ class CentralCbfFilter:
         solved = margin.min(-1, initial=0.0) >= 0.0
         if self._warm is None or self._warm.shape != v.shape:
             self._warm = np.zeros_like(v)
-        eye = np.eye(n)
-        lb, ub = np.full(n, -vmax), np.full(n, vmax)
+        eye, lb, ub = _box(n, vmax)
         touched = np.flatnonzero(~solved)
+        slack = np.zeros(bsz)
         for e in touched:
+            Ae, be = A[e], b[e]
             keep = needed[e]
-            res = solve_qp(self.solver, eye, -v[e], -A[e, keep], -b[e, keep], lb, ub, initvals=self._warm[e])
+            res = solve_qp(self.solver, eye, -v[e], -Ae[keep], -be[keep], lb, ub, initvals=self._warm[e])
+            self.qp_seconds += res.seconds
             if res.found:
                 x = np.clip(res.x, -vmax, vmax)
-                if (row_violation(A[e], b[e], x) <= TOL).all():
-                    out[e], solved[e] = x, True
+                m_e = Ae @ x - be  # re-check here, independently of the backend
+                if m_e.min() >= -TOL:
+                    out[e], solved[e], margin[e] = x, True, m_e
                     continue
-            out[e] = self._relaxed(A[e], b[e], h[e], v[e], vmax)
+            out[e] = self._relaxed(Ae, be, h[e], v[e], vmax)
+            margin[e] = Ae @ out[e] - be
+            slack[e] = np.maximum(-margin[e], 0.0).sum()
         self._warm = out  # a fresh array every call
-        slack = np.zeros(bsz)
-        if touched.size:  # margins at the applied speeds, where they differ from the proposal
-            margin[touched] = np.einsum("brn,bn->br", A[touched], out[touched]) - b[touched]
-            slack[touched] = np.where(solved[touched], 0.0, np.maximum(-margin[touched], 0.0).sum(-1))
         active = ((np.abs(margin) <= TOL) & needed).sum(-1)
         u = np.empty(controls.shape)
         u[..., V] = out
@@ -236,6 +244,7 @@ class DecentralCbfFilter:
     sensing_radius: float = 2.0
     steer: bool = True
     name: str = "decentral"
+    qp_seconds: float = field(default=0.0, init=False, repr=False)
 
     def reach(self, world: World) -> float:
         """Smallest sensing radius that keeps the guarantee in ``world``, metres."""
@@ -319,6 +328,7 @@ class DecentralCbfFilter:
             G = np.zeros((len(i), n))
             G[np.arange(len(i)), i] = -A[e, i, k]
             res = solve_qp(self.solver, eye, -v[e], G, -b[e, i, k], lb, ub)
+            self.qp_seconds += res.seconds
             if res.found:
                 out[e] = np.clip(res.x, -vmax, vmax)
             else:
