@@ -151,3 +151,19 @@ def test_where_outside_reports_exit_points(world):
     assert w["count"] == n_out
     if n_out:
         assert 0.2 <= w["median_lambda"] <= 1.0 and 0.0 <= w["near_obstacle"] <= 1.0
+
+
+def test_bias_residual_is_constant_full_size_and_deviates_more(world):
+    from formctl.analysis.perturbation import BiasResidual
+
+    bias = BiasResidual(0.3, seed=4)
+    ug = np.zeros((3, world.n_robots, 2))
+    r1 = bias.residual(world.start, world, ug)
+    np.testing.assert_array_equal(r1, bias.residual(world.start, world, ug))
+    np.testing.assert_allclose(np.abs(r1), 0.3 * world.bounds * np.ones_like(r1))
+    pipe = build_pipeline(PipelineSpec())
+    rand = deviation_sweep(world, pipe, bounds=(0.05,), draws=2, horizon=100, gate="none")
+    const = deviation_sweep(world, pipe, bounds=(0.05,), draws=2, horizon=100, gate="none", residual="bias")
+    assert np.median(const.max_dev) > np.median(rand.max_dev)  # a bias does not average out
+    with pytest.raises(ConfigError, match="residual"):
+        deviation_sweep(world, pipe, residual="sine")

@@ -34,6 +34,7 @@ __all__ = [
     "DeviationSweep",
     "deviation_sweep",
     "fit_gain",
+    "BiasResidual",
 ]
 
 
@@ -341,6 +342,30 @@ class DeviationSweep:
         ]
 
 
+@dataclass
+class BiasResidual:
+    """A constant residual ``beta * (+-v_max, +-omega_max)``, signs drawn once per environment and robot.
+
+    Parameters
+    ----------
+    bound : float
+        beta, fraction of the input bounds.
+    seed : int
+        Seed of the signs.
+    """
+
+    bound: float = 1.0
+    seed: int = 0
+    name: str = "bias"
+    signs: np.ndarray | None = field(default=None, init=False, repr=False)
+
+    def residual(self, poses: np.ndarray, world: World, u_guide: np.ndarray) -> np.ndarray:
+        """Residual ``(B, N, 2)`` in m/s and rad/s (the same every step)."""
+        if self.signs is None or self.signs.shape != u_guide.shape:
+            self.signs = np.random.default_rng(self.seed).choice([-1.0, 1.0], size=u_guide.shape)
+        return self.signs * self.bound * world.bounds
+
+
 def _pad(poses: np.ndarray, length: int) -> np.ndarray:
     """Repeat the last pose so ``(B, T+1, N, 3)`` has ``length`` rows."""
     if poses.shape[1] >= length:
@@ -358,6 +383,7 @@ def deviation_sweep(
     gate: str = "min-rule",
     seed: int = 0,
     horizon: int | None = None,
+    residual: str = "random",
 ) -> DeviationSweep:
     """Perturb ``pipeline``'s guidance loop with random bounded residuals and measure the drift.
 
@@ -380,6 +406,10 @@ def deviation_sweep(
     seed : int
         Seed of the residual generators.
     horizon : int, optional
+    residual : str
+        ``random`` (i.i.d. uniform in the bound every step, `RandomResidual`) or ``bias`` (a
+        constant residual of full size beta with random signs per run and robot, `BiasResidual`:
+        it does not average out, so it is closer to the worst case for the integrating modes).
 
     Returns
     -------
@@ -392,6 +422,9 @@ def deviation_sweep(
         raise ConfigError(f"draws: must be >= 1, got {draws}")
     if gate not in ("min-rule", "none"):
         raise ConfigError(f"gate: choose min-rule or none, got {gate!r}")
+    if residual not in ("random", "bias"):
+        raise ConfigError(f"residual: choose random or bias, got {residual!r}")
+    make = RandomResidual if residual == "random" else BiasResidual
     from formctl.pipeline import UnicyclePlant
 
     e = world.batch
@@ -410,7 +443,7 @@ def deviation_sweep(
     lam_t = np.zeros(shapes + (h,))
     checks = []
     for i, beta in enumerate(bounds_arr):
-        pipe = replace(base_pipe, corrector=RandomResidual(float(beta), seed=seed + i), gate=g)
+        pipe = replace(base_pipe, corrector=make(float(beta), seed=seed + i), gate=g)
         roll = simulate(big, pipe, horizon=horizon, record_stages=True)
         checks.append(check_rollout(roll, big, lambda_min=lmin))
         length = max(roll.poses.shape[1], base.poses.shape[1])

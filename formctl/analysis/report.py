@@ -150,14 +150,16 @@ def _sweep_section(out: Path, settings: ReproduceSettings, spec: PipelineSpec) -
         roll = simulate(world, build_pipeline(s), record_stages=True)
         res["eq9"][label] = check_rollout(roll, world, lambda_min=spec.lambda_min).as_dict()
     base = build_pipeline(replace(spec, controller=None, filter="none", noise=False))
-    for gate in ("min-rule", "none"):
-        sw = deviation_sweep(world, base, settings.sweep_bounds, draws=settings.sweep_draws, gate=gate, seed=7)
-        res["sweep"][gate] = sw.rows()
-        res["gains"][gate] = sw.gains()
-        res["typical_gain"][gate] = sw.typical_gain()
+    for label, gate, kind in (("min-rule", "min-rule", "random"), ("none", "none", "random"),
+                              ("min-rule, bias", "min-rule", "bias")):
+        sw = deviation_sweep(world, base, settings.sweep_bounds, draws=settings.sweep_draws, gate=gate, seed=7,
+                             residual=kind)
+        res["sweep"][label] = sw.rows()
+        res["gains"][label] = sw.gains()
+        res["typical_gain"][label] = sw.typical_gain()
         outside = sw.outside()
-        res.setdefault("where", {})[gate] = sw.where_outside(lambda_min=spec.lambda_min)
-        res["outside"][gate] = {
+        res.setdefault("where", {})[label] = sw.where_outside(lambda_min=spec.lambda_min)
+        res["outside"][label] = {
             "count": len(outside), "runs": sw.max_dev.size,
             "failed": sum(1 for o in outside if not o["success"]),
             "base_failed": sum(1 for o in outside if not o["base_success"]),
@@ -423,8 +425,9 @@ def _report_markdown(rows, verdicts, pert, lin, figs, fig1_note, timing, total, 
         L.append(f"| {label} | {chk['steps']} | {chk['holds']} | {chk['max_excess']:.2e} | "
                  f"{100 * chk['applied_within']:.1f} % | {fc['mean']:.4f} / {fc['p95']:.4f} / {fc['max']:.4f} | "
                  f"{100 * fc['changed']:.1f} % |")
-    L.append("\nDeviation of the perturbed loop (guidance + projection + random residual bounded by beta, through the "
-             "gate) from the guidance loop started in the same state, no disturbance:\n")
+    L.append("\nDeviation of the perturbed loop (guidance + projection + residual bounded by beta, through the gate) "
+             "from the guidance loop started in the same state, no disturbance. `random`: i.i.d. uniform residual; "
+             "`bias`: a constant residual of full size beta with random signs per run and robot:\n")
     L.append("| gate | beta | worst max dev m | mean max dev m | worst goal-error growth m | worst / mean form.-error "
              "growth mm | success | mean lambda | within 2x typical gain |\n|---|---|---|---|---|---|---|---|---|")
     for gate, rws in pert["sweep"].items():
@@ -486,6 +489,15 @@ def _report_markdown(rows, verdicts, pert, lin, figs, fig1_note, timing, total, 
              + ", ".join(f"{s} {1000 * p:.1f} mm" for s, p in pred.items())
              + f"; the deviation sweep (all formations, obstacles, lambda = 1) measured a worst-case formation-error "
                f"growth of {_fmt(1000 * fg if fg is not None else None, 1)} mm per unit beta.\n")
+    along = float(np.mean([rep["goal"]["along"]["peak"] for rep in lin["report"].values()]))
+    r_goal, lam_floor = 0.18, 0.2
+    beta_crit = r_goal / (lam_floor * along)
+    bias_rows = pert["sweep"].get("min-rule, bias", [])
+    L.append(f"\nAt the goal the gate sits at its floor lambda_min = {lam_floor}, and a residual that does not average out "
+             f"(a bias) can leave the centroid offset by lambda_min x beta x {along:.2f} m when every robot is biased the same way (the along-track gain of the "
+             f"final-approach model, equal to its DC gain v_max / k_p), so the evaluation radius {r_goal} m is out of "
+             f"reach for beta > {beta_crit:.2f} in that worst case. Measured success with the random-sign bias residual: "
+             + ", ".join(f"beta {r['beta']:.2f}: {100 * r['success']:.0f} %" for r in bias_rows) + ".\n")
     L.append("\nEvery registered guidance law linearised numerically through the real code (central differences of "
              "one pipeline step: guidance with its state held at the reference, clip, unicycle, Kabsch projection), "
              f"square formation in free space after 5 steps, gains over {settings.linear_steps} steps:\n")

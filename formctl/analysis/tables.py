@@ -169,7 +169,11 @@ def compare(a: Row, b: Row, key: str) -> tuple[float, float, float]:
     elif np.all(va == va[0]) and np.all(vb == vb[0]):
         p = 1.0 if va[0] == vb[0] else 0.0
     else:
-        p = stats.ttest_ind(va, vb, equal_var=False).pvalue
+        import warnings
+
+        with warnings.catch_warnings():  # near-constant samples: scipy warns, the p-value is still usable
+            warnings.simplefilter("ignore", RuntimeWarning)
+            p = stats.ttest_ind(va, vb, equal_var=False).pvalue
     return float(va.mean()), float(vb.mean()), float(p)
 
 
