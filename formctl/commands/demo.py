@@ -12,7 +12,7 @@ from formctl.io import load_episode
 from formctl.scenario import paper_scenario
 
 #: The demo's pipeline: the safe default of the library.
-DEMO_DEFAULTS = {"guidance": "paper", "filter": "none", "projection": "state"}
+DEMO_DEFAULTS = {"guidance": "paper", "filter": "central", "projection": "safe-state"}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
