@@ -126,6 +126,9 @@ def test_cli_train_then_eval(tmp_path, capsys):
     assert rc == 0 and (run / "best.pt").exists()
     rc = cli(["train", "--resume", str(run), "--episodes", "6", "--no-progress"])
     assert rc == 0 and len(_lines(run / "log.jsonl")) == 6
+    extended = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+    assert extended.episodes == 6 and extended.curriculum_fraction == pytest.approx(0.5 * 4 / 6)
+    assert goal_radius_at(extended, 1) == pytest.approx(goal_radius_at(tiny(episodes=4), 1))
     out = tmp_path / "ev"
     rc = cli(["eval", str(run / "best.pt"), "--episodes", "3", "--out", str(out), "--mismatch", "gain_v=0.9"])
     assert rc == 0

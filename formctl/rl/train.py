@@ -305,7 +305,11 @@ def train(
             raise CheckpointError(f"{ckpt_path}: a policy file, not a training checkpoint; cannot resume from it")
         saved = TrainConfig.from_dict(state["config"])
         if cfg is not None and cfg.episodes != saved.episodes:
-            saved = TrainConfig.from_dict({**state["config"], "episodes": cfg.episodes})
+            # Extending a run keeps its curriculum: the radius schedule stays fixed in episodes.
+            span = saved.curriculum_fraction * saved.episodes
+            saved = TrainConfig.from_dict(
+                {**state["config"], "episodes": cfg.episodes, "curriculum_fraction": min(1.0, span / cfg.episodes)}
+            )
         cfg = saved
         run = _Run(cfg)
         run.load(state)
