@@ -39,6 +39,7 @@ from formctl.guidance.virtual_structure import (
     follow_paths,
     group_push,
     plan_paths,
+    points_along,
     slot_motion,
     track_slots,
 )
@@ -238,18 +239,6 @@ class BodyNmpc:
     def predict(self, z0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Predicted body states ``(H+1, 3)`` from ``z0 (3,)`` under ``u (H, 2)``."""
         return np.asarray(self._rollout(z0, u.T)).T
-
-
-def points_along(paths: np.ndarray, arclength: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Points at arc lengths ``s`` ``(B, M, H)`` along ``paths`` ``(B, M, W, 2)``, ``(B, M, H, 2)`` m."""
-    s = np.clip(s, 0.0, arclength[..., -1:])
-    j = np.clip((arclength[..., None, 1:] <= s[..., None]).sum(-1), 0, paths.shape[-2] - 2)
-    s0 = np.take_along_axis(arclength, j, -1)
-    p0 = np.take_along_axis(paths, j[..., None], -2)
-    p1 = np.take_along_axis(paths, (j + 1)[..., None], -2)
-    seg = np.linalg.norm(p1 - p0, axis=-1)
-    frac = np.clip((s - s0) / np.maximum(seg, 1e-12), 0.0, 1.0)
-    return p0 + frac[..., None] * (p1 - p0)
 
 
 @dataclass

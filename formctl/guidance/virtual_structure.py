@@ -38,6 +38,7 @@ __all__ = [
     "VirtualStructureGuidance",
     "plan_paths",
     "follow_paths",
+    "points_along",
     "track_slots",
     "default_track_gain",
 ]
@@ -240,7 +241,7 @@ def follow_paths(
     progress : ndarray, shape (B, M)
         Updated arc length (non-decreasing), m.
     remaining : ndarray, shape (B, M)
-        Path length left from the closest point plus the distance to it, m.
+        Path length left from the progress point plus the distance back to it, m.
     """
     a, b = paths[..., :-1, :], paths[..., 1:, :]
     seg = b - a
@@ -250,18 +251,29 @@ def follow_paths(
     dist = np.linalg.norm(centroid[..., None, :] - foot, axis=-1)
     k = np.argmin(dist, axis=-1)
     s_here = np.take_along_axis(arclength[..., :-1] + t * np.sqrt(ll), k[..., None], -1)[..., 0]
-    gap = np.take_along_axis(dist, k[..., None], -1)[..., 0]
     progress = np.maximum(progress, s_here)
     total = arclength[..., -1]
-    s_target = np.minimum(progress + carrot, total)
-    j = np.clip((arclength[..., 1:] <= s_target[..., None]).sum(-1), 0, paths.shape[-2] - 2)
-    s0 = np.take_along_axis(arclength, j[..., None], -1)[..., 0]
-    p0 = np.take_along_axis(paths, j[..., None, None], -2)[..., 0, :]
-    p1 = np.take_along_axis(paths, (j + 1)[..., None, None], -2)[..., 0, :]
-    seg_len = np.linalg.norm(p1 - p0, axis=-1)
-    frac = np.clip((s_target - s0) / np.maximum(seg_len, 1e-12), 0.0, 1.0)
-    target = p0 + frac[..., None] * (p1 - p0)
+    pts = points_along(paths, arclength, np.stack([progress, progress + carrot], -1))
+    here, target = pts[..., 0, :], pts[..., 1, :]
+    # Remaining = the path left from the progress point plus the way back to it (not to the
+    # nearest segment: a body pushed back along its path must not count as arrived).
+    gap = np.linalg.norm(centroid - here, axis=-1)
     return target, progress, total - progress + gap
+
+
+def points_along(paths: np.ndarray, arclength: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points at arc lengths ``s`` ``(B, M, H)`` along ``paths`` ``(B, M, W, 2)``, ``(B, M, H, 2)`` m.
+
+    Arc lengths beyond the path's ends are clamped to them.
+    """
+    s = np.clip(s, 0.0, arclength[..., -1:])
+    j = np.clip((arclength[..., None, 1:] <= s[..., None]).sum(-1), 0, paths.shape[-2] - 2)
+    s0 = np.take_along_axis(arclength, j, -1)
+    p0 = np.take_along_axis(paths, j[..., None], -2)
+    p1 = np.take_along_axis(paths, (j + 1)[..., None], -2)
+    seg = np.linalg.norm(p1 - p0, axis=-1)
+    frac = np.clip((s - s0) / np.maximum(seg, 1e-12), 0.0, 1.0)
+    return p0 + frac[..., None] * (p1 - p0)
 
 
 def track_slots(
