@@ -51,17 +51,19 @@ def collect(n_random: int, stride: int) -> list[tuple]:
     return out
 
 
-def time_filter(filt, instances, repeat: int = 1) -> tuple[np.ndarray, float]:
-    """Per-instance wall time (s, the fastest of ``repeat`` calls: robust to other load on the
-    machine) and the backend's mean share per call (s)."""
-    filt.qp_seconds = 0.0
+def time_filter(filt, instances, repeat: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Per-instance wall time of the whole call and of the backend alone (s), each the fastest of
+    ``repeat`` calls (robust to other load on the machine)."""
     times = np.full(len(instances), np.inf)
+    backend = np.full(len(instances), np.inf)
     for _ in range(repeat):
         for k, (wb, p, u) in enumerate(instances):
+            q0 = filt.qp_seconds
             t = time.perf_counter()
             filt.filter(p, u, wb)
             times[k] = min(times[k], time.perf_counter() - t)
-    return times, filt.qp_seconds / max(len(instances) * repeat, 1)
+            backend[k] = min(backend[k], filt.qp_seconds - q0)
+    return times, backend
 
 
 def best_of(fn, instances, repeat: int) -> np.ndarray:
@@ -201,7 +203,7 @@ def main() -> None:
         make_decentral_filter().filter(p, u, wb)
 
     print("\ncentralised filter, per step (us, median / p99)")
-    print(f"{'solver':10s} {'all steps':>19s} {'active steps':>19s} {'backend alone':>14s} {'raw max viol':>13s}")
+    print(f"{'solver':10s} {'all steps':>19s} {'active steps':>19s} {'backend median':>14s} {'raw max viol':>13s}")
     table = {}
     for solver in installed_solvers():
         filt = make_central_filter(solver)
@@ -210,7 +212,7 @@ def main() -> None:
         viol = raw_violation(solver, act, params)
         table[solver] = (t_all, t_act)
         flag = "" if viol <= TOL else "  > 1e-6"
-        print(f"{solver:10s} {us(t_all)} {us(t_act)} {qp * 1e6:14.1f} {viol:13.2e}{flag}")
+        print(f"{solver:10s} {us(t_all)} {us(t_act)} {np.median(qp) * 1e6:14.1f} {viol:13.2e}{flag}")
     if "osqp" in installed_solvers():
         loose = raw_violation("osqp", act, params, options={})
         print(f"(osqp with its default tolerances: raw max violation {loose:.2e} m; the filter re-checks and falls back)")
@@ -222,7 +224,7 @@ def main() -> None:
     for solver in installed_solvers():
         filt = make_decentral_filter(solver)
         t_act2, qp = time_filter(filt, act, args.repeat)
-        print(f"{solver:10s} {'':19s} {us(t_act2)} {qp * 1e6:14.1f}")
+        print(f"{solver:10s} {'':19s} {us(t_act2)} {np.median(qp) * 1e6:14.1f}")
 
     print("\nbaselines on the active steps, cold (us, median / p99) and ratio of medians to "
           f"the default central filter ({DEFAULT_SOLVER})")
