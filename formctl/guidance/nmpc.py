@@ -84,6 +84,8 @@ class NmpcGains:
     yield_zone, yield_retreat, yield_goal_radius : float
         A formation within ``d_group + yield_zone`` of a higher-priority one that is farther
         than ``yield_goal_radius`` from its goal aims ``yield_retreat`` back along its path, m.
+    yield_speed : float
+        Rate at which a yielding formation's progress point moves back along its path, m/s.
     park_clearance : float
         A body within half the goal radius of its goal, at rest, with no other formation
         within ``d_group + park_clearance`` (m), is not re-solved (it stays parked).
@@ -120,6 +122,7 @@ class NmpcGains:
     yield_zone: float = 0.5
     yield_retreat: float = 1.5
     yield_goal_radius: float = 0.5
+    yield_speed: float = 0.4
     park_clearance: float = 1.0
     stall_speed: float = 0.05
     stall_gap: float = 0.3
@@ -146,8 +149,10 @@ class BodyNmpc:
         h, g = gains.horizon, gains
         self.gains, self.h, self.n_obs, self.n_oth, self.dt = gains, h, n_obstacles, n_others, dt
         u = ca.SX.sym("u", 2, h)
-        s = ca.SX.sym("s", n_others)
-        so = ca.SX.sym("so", n_obstacles)
+        # One slack per constraint and step: a single slack over the horizon would let a body that
+        # starts inside a margin drift deeper at every later step at no extra cost.
+        s = ca.SX.sym("s", n_others * h)
+        so = ca.SX.sym("so", n_obstacles * h)
         z0 = ca.SX.sym("z0", 3)
         ref = ca.SX.sym("ref", 2, h)
         obs = ca.SX.sym("obs", 3, n_obstacles)  # x, y, inflated radius
@@ -167,11 +172,11 @@ class BodyNmpc:
             cost += g.r_v * v**2 + g.r_w * w**2 + g.r_d * ca.sumsqr(u[:, k] - last)
             last = u[:, k]
             for j in range(n_obstacles):
-                cons.append(ca.sumsqr(z[:2] - obs[:2, j]) - obs[2, j] ** 2 + so[j])
+                cons.append(ca.sumsqr(z[:2] - obs[:2, j]) - obs[2, j] ** 2 + so[k * n_obstacles + j])
                 lbg.append(0.0)
                 ubg.append(ca.inf)
             for n in range(n_others):
-                cons.append(ca.sumsqr(z[:2] - oth[:, n * h + k]) - dsep**2 + s[n])
+                cons.append(ca.sumsqr(z[:2] - oth[:, n * h + k]) - dsep**2 + s[k * n_others + n])
                 lbg.append(0.0)
                 ubg.append(ca.inf)
             cons += [z[0] - box[0], box[1] - z[0], z[1] - box[2], box[3] - z[1]]
@@ -191,10 +196,20 @@ class BodyNmpc:
                                        "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6})
         self.solver_warm = ca.nlpsol("body_nmpc_warm", "ipopt", {"x": x, "f": cost, "g": ca.vertcat(*cons), "p": p},
                                      self.opts_warm)
-        lbx = np.concatenate([np.tile([-g.v_reverse, -g.omega_body], h), np.zeros(n_others + n_obstacles)])
-        ubx = np.concatenate([np.tile([g.v_body, g.omega_body], h), np.full(n_others + n_obstacles, np.inf)])
+        n_slack = (n_others + n_obstacles) * h
+        lbx = np.concatenate([np.tile([-g.v_reverse, -g.omega_body], h), np.zeros(n_slack)])
+        ubx = np.concatenate([np.tile([g.v_body, g.omega_body], h), np.full(n_slack, np.inf)])
         self.lbx, self.ubx, self.lbg, self.ubg = lbx, ubx, np.array(lbg), np.array(ubg)
         self.nx, self.ng = x.shape[0], len(lbg)
+
+    def shift(self, x: np.ndarray) -> np.ndarray:
+        """Shift a decision-variable vector (inputs, separation and obstacle slacks) one step ahead."""
+        h, out, start = self.h, [], 0
+        for width in (2, self.n_oth, self.n_obs):
+            block = x[start : start + width * h]
+            out += [block[width:], block[len(block) - width :]]
+            start += width * h
+        return np.concatenate(out)
 
     @staticmethod
     def _states(z0: Any, u: Any, dt: float) -> Any:
@@ -333,6 +348,8 @@ class NmpcGuidance:
         m_n = c.shape[1]
         higher = np.tril(np.ones((m_n, m_n), dtype=bool), -1)  # [m, n]: n has priority over m
         yielding = (higher & (dist < world.d_group + g.yield_zone) & moving[:, None, :]).any(-1)
+        # While yielding, the progress point itself moves back, so the body keeps clearing the way.
+        progress = np.where(yielding, np.maximum(state.progress - g.yield_speed * world.dt, 0.0), progress)
         back = np.maximum(progress - g.yield_retreat, 0.0)[..., None] + np.zeros(h)
         s = np.where(yielding[..., None], back, s)
         ref = points_along(state.paths, state.arclength, s)
@@ -381,8 +398,8 @@ class NmpcGuidance:
                 p = prob.params(z0, ref[b, m], o, others, box, u_prev, world.d_group + g.group_margin)
                 w = state.warm[b][m] if self.warm_start else None
                 if w is not None:
-                    x0 = np.concatenate([w["u"][1:].ravel(), w["u"][-1], w["x"][2 * h :]])
-                    lam_x = np.concatenate([w["lam_x"][2:2 * h], w["lam_x"][2 * h - 2:]])
+                    x0 = prob.shift(w["x"])
+                    lam_x = prob.shift(w["lam_x"])
                     blk = prob.ng // h
                     lam_g = np.concatenate([w["lam_g"][blk:], w["lam_g"][-blk:]])
                     sol = prob.solve(p, x0, lam_x, lam_g)
