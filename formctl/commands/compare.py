@@ -175,7 +175,7 @@ def _fmt(v: Any, key: str) -> str:
     if key == "formation_error":
         return f"{v:.4f}"
     if key.endswith("_ms"):
-        return f"{v:.2f}"
+        return f"{v:.3f}"
     return f"{v:.1f}" if isinstance(v, float) else str(v)
 
 
