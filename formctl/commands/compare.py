@@ -218,7 +218,9 @@ def write_outputs(rows: dict[str, dict[str, Any]], out: Path) -> list[Path]:
             ax.bar(np.arange(len(laws)) + j * width, [0.0 if v is None else v for v in vals], width, label=cond)
         ax.set_xticks(np.arange(len(laws)) + width * (len(conds) - 1) / 2, laws)
         ax.set_title(title, fontsize=9)
-    axes[0].legend(fontsize=8)
+        top = ax.get_ylim()[1]
+        ax.set_ylim(0.0, top if top > 0 else 1.0)
+    axes[0].legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(out / "compare.png", dpi=110)
     plt.close(fig)
