@@ -133,6 +133,15 @@ def obstacle_barrier(positions: np.ndarray, obstacles: np.ndarray, margin: float
 def group_barrier(positions: np.ndarray, formations: FormationSet, distance: float) -> tuple[np.ndarray, np.ndarray]:
     """Formation-formation barrier ``h_ab = ||c_a - c_b|| - distance`` on the centroids.
 
+    Parameters
+    ----------
+    positions : ndarray, shape (B, N, 2|3)
+        Metres.
+    formations : FormationSet
+        Gives the centroids ``c_m``.
+    distance : float
+        Required centroid distance, metres.
+
     Returns
     -------
     h : ndarray, shape (B, M, M)
@@ -153,6 +162,15 @@ _WS_GRAD = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
 def workspace_barrier(positions: np.ndarray, workspace: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """Workspace barrier: the four signed distances to ``[xmin, xmax, ymin, ymax]`` shrunk by ``margin``.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (B, N, 2|3)
+        Metres.
+    workspace : ndarray, shape (4,)
+        ``[xmin, xmax, ymin, ymax]``, metres.
+    margin : float
+        Metres (the robot radius keeps the whole body inside).
 
     Returns
     -------
@@ -195,8 +213,9 @@ def _pair_index(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def barrier_values(poses: np.ndarray, world: World, params: BarrierParams) -> dict[str, np.ndarray]:
-    """Every barrier at ``poses`` ``(B, N, 3)``, for checks: ``pair (B, P)``, ``obstacle (B, N, L)``,
-    ``group (B, Q)``, ``workspace (B, N, 4)``, metres (``P`` robot pairs, ``Q`` formation pairs)."""
+    """Every barrier at ``poses`` ``(B, N, 3)`` of ``world`` with the margins of ``params``, for checks:
+    ``pair (B, P)``, ``obstacle (B, N, L)``, ``group (B, Q)``, ``workspace (B, N, 4)`` (if enabled),
+    metres (``P`` robot pairs in ``triu`` order, ``Q`` formation pairs)."""
     n, m = world.n_robots, world.formations.n_formations
     iu = _pair_index(n)
     gu = _pair_index(m)
@@ -216,6 +235,8 @@ def _headings(poses: np.ndarray) -> np.ndarray:
 
 def central_rows(poses: np.ndarray, world: World, params: BarrierParams) -> BarrierRows:
     """All rows of one environment-wide QP per environment: ``A (B, R, N)``, ``b (B, R)``.
+
+    ``poses (B, N, 3)`` of ``world``; margins and decay from ``params``.
 
     ``R = N(N-1)/2 + N L + M(M-1)/2 (+ 4 N)``: every robot pair, robot-obstacle pair,
     formation pair and (optionally) workspace side.
@@ -263,6 +284,8 @@ def central_rows(poses: np.ndarray, world: World, params: BarrierParams) -> Barr
 
 def decentral_rows(poses: np.ndarray, world: World, params: BarrierParams, sensing_radius: float) -> BarrierRows:
     """Each robot's own rows in its own speed: ``A (B, N, R)``, ``b (B, N, R)``, ``R = N + L + M (+4)``.
+
+    ``poses (B, N, 3)`` of ``world``; margins and decay from ``params``; ``sensing_radius`` in metres.
 
     A pairwise row is shared half and half (``-gamma h / 2`` each), a formation-pair row in
     proportion to the robots involved (``-gamma h / (n_a + n_b)`` each), so that if every robot

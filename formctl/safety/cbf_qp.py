@@ -348,6 +348,21 @@ def steer_blocked(
     closer to its motion, preferring its right-hand side in a tie, so that two robots or
     formations meeting head-on pass each other instead of waiting forever). Other robots keep
     ``omega (B, N)``.
+
+    Parameters
+    ----------
+    poses : ndarray, shape (B, N, 3)
+    v_prop, v_out : ndarray, shape (B, N)
+        Proposed (clipped) and filtered speeds, m/s.
+    omega : ndarray, shape (B, N)
+        Heading rates to start from, rad/s.
+    world : World
+    params : BarrierParams
+
+    Returns
+    -------
+    ndarray, shape (B, N)
+        Heading rates, rad/s, within ``omega_max``.
     """
     blocked = np.abs(v_out) < np.abs(v_prop) - 0.05 * world.v_max
     if not blocked.any():

@@ -49,7 +49,8 @@ def _limit(h: np.ndarray, slope: np.ndarray, share: float) -> np.ndarray:
 
 def safe_step_fraction(poses: np.ndarray, step: np.ndarray, world: World, params: BarrierParams) -> np.ndarray:
     """Per-robot fraction ``beta (B, N)`` of the planar ``step (B, N, 2)`` (m) that keeps every
-    robot, obstacle and workspace barrier at ``poses (B, N, 3)`` non-negative (or not worse)."""
+    robot, obstacle and workspace barrier of ``world`` (margins from ``params``) at
+    ``poses (B, N, 3)`` non-negative, or not more negative than it was."""
     hp, gp = pair_barrier(poses, world.d_min + params.buffer)
     beta = _limit(hp, (gp * step[:, :, None, :]).sum(-1), 0.5).min(-1)
     if world.obstacles.shape[1]:
