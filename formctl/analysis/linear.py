@@ -266,14 +266,14 @@ def peak_gain(sys: control.StateSpace, steps: int, outputs: slice | list[int] | 
 
 
 def worst_case_input(sys: control.StateSpace, steps: int, output: int) -> np.ndarray:
-    """The unit-bounded input ``(m, steps)`` that drives ``y[output]`` to its peak at step ``steps``."""
+    """The unit-bounded input ``(m, steps)`` that drives ``y[output]`` of ``sys`` to its peak at step ``steps``."""
     h = _markov(sys, steps)[:, output, :]  # (j, m)
     w = np.sign(h[::-1]).T  # w_k = sign(h_{steps-1-k})
     return w
 
 
 def rms_gain(sys: control.StateSpace, steps: int, variance: float = 1.0 / 3.0) -> np.ndarray:
-    """RMS of every output at step ``steps`` for i.i.d. inputs of the given variance, ``(p,)``.
+    """RMS of every output of ``sys`` at step ``steps`` for i.i.d. inputs of the given variance, ``(p,)``.
 
     ``variance = 1/3`` is a residual uniform on ``[-1, 1]`` (multiply by beta for ``[-beta, beta]``).
     """
@@ -308,7 +308,9 @@ def hinf_gain(sys: control.StateSpace, grid: int = 2048) -> float:
 
 
 def minimal(sys: control.StateSpace, tol: float = 1e-8) -> control.StateSpace:
-    """Remove uncontrollable, then unobservable modes (orthogonal Krylov bases; no slycot needed).
+    """Remove uncontrollable, then unobservable modes of ``sys`` (orthogonal Krylov bases; no slycot needed).
+
+    ``tol`` is the relative singular-value threshold of the rank decisions.
 
     Both subspaces are ``A``-invariant, so restricting to an orthonormal basis of the
     controllable subspace, then to the observable part of that, keeps the transfer function.
@@ -563,7 +565,11 @@ def pipeline_model(world: World, pipeline: Any, *, warmup: int = 0, eps: float =
 
 
 def model_summary(sys: control.StateSpace, n_formations: int, steps: int = 40) -> dict[str, Any]:
-    """Spectral facts and gains of a `pipeline_model`: marginal poles, slowest stable |z|, shape and centroid gains."""
+    """Spectral facts and gains of a `pipeline_model` ``sys``: marginal poles, slowest stable |z|, shape and centroid gains.
+
+    ``n_formations`` says how many centroid outputs come first (2 each); ``steps`` is the horizon of the
+    finite-horizon gains.
+    """
     poles = sys.poles()
     mag = np.abs(poles)
     stable = mag[mag < 1 - 1e-6]

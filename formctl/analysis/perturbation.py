@@ -165,6 +165,16 @@ def check_eq9(
 def check_rollout(rollout: Rollout, world: World, *, lambda_min: float = 0.2, tol: float = 1e-9) -> Eq9Check:
     """`check_eq9` on a rollout simulated with ``record=True, record_stages=True``.
 
+    Parameters
+    ----------
+    rollout : Rollout
+    world : World
+        The rollout's world (supplies the input bounds).
+    lambda_min : float
+        Floor of the gate.
+    tol : float
+        Absolute tolerance in normalised units.
+
     Steps after an episode's end are not checked.
     """
     st = rollout.stages
@@ -272,6 +282,8 @@ class DeviationSweep:
     def within(self, small: float = 0.25, slack: float = 2.0) -> np.ndarray:
         """Fraction of (episode, draw) runs whose ``max_dev`` stays below ``slack * g * beta``, ``(K,)``.
 
+        ``small`` is the largest bound used to fit ``g``.
+
         ``g`` is `typical_gain`: runs outside are those that leave the linear bounded-neighbourhood
         regime (another way round an obstacle or another formation, a late or missed goal).
         """
@@ -279,7 +291,10 @@ class DeviationSweep:
         return (self.max_dev <= lim + 1e-12).mean(axis=(1, 2))
 
     def outside(self, small: float = 0.25, slack: float = 2.0) -> list[dict[str, float]]:
-        """The runs outside the linear regime: beta, episode, draw, ``max_dev``, success, mean lambda."""
+        """The runs outside the linear regime: beta, episode, draw, ``max_dev``, success, mean lambda.
+
+        ``small`` and ``slack`` as in `within`.
+        """
         lim = slack * self.typical_gain(small) * self.bounds[:, None, None]
         idx = np.argwhere(self.max_dev > lim + 1e-12)
         return [
@@ -292,6 +307,7 @@ class DeviationSweep:
     def where_outside(self, small: float = 0.25, slack: float = 2.0, lambda_min: float = 0.2) -> dict[str, float]:
         """Where the runs outside the linear regime first leave ``slack * typical_gain * beta``.
 
+        ``small`` and ``slack`` as in `within`; ``lambda_min`` is the gate floor.
         Returns the count, and at the first step outside: the median gate value, the fraction
         of those steps with the gate at its floor, the median smallest obstacle clearance and
         mean goal distance (m), the fraction within 1 m of an obstacle margin, and for
@@ -322,7 +338,7 @@ class DeviationSweep:
         }
 
     def rows(self, small: float = 0.25, slack: float = 2.0) -> list[dict[str, float]]:
-        """One summary row per bound (for tables)."""
+        """One summary row per bound (for tables); ``small`` and ``slack`` as in `within`."""
         inside = self.within(small, slack)
         return [
             {
@@ -360,7 +376,8 @@ class BiasResidual:
     signs: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def residual(self, poses: np.ndarray, world: World, u_guide: np.ndarray) -> np.ndarray:
-        """Residual ``(B, N, 2)`` in m/s and rad/s (the same every step)."""
+        """Residual ``(B, N, 2)`` in m/s and rad/s (the same every step); ``poses`` and ``u_guide`` give the
+        shape, ``world`` the bounds."""
         if self.signs is None or self.signs.shape != u_guide.shape:
             self.signs = np.random.default_rng(self.seed).choice([-1.0, 1.0], size=u_guide.shape)
         return self.signs * self.bound * world.bounds

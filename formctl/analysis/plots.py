@@ -92,7 +92,7 @@ def plot_trajectories(
 
 
 def read_jsonl(path: str | Path) -> list[dict]:
-    """Rows of a ``.jsonl`` file (blank lines skipped); a malformed line raises naming its number."""
+    """Rows of the ``.jsonl`` file at ``path`` (blank lines skipped); a malformed line raises naming its number."""
     import json
 
     from formctl.errors import ConfigError
@@ -171,10 +171,10 @@ def _save(fig: plt.Figure, path: str | Path) -> Path:
 
 def animate_episode(episode: Mapping[str, np.ndarray], path: str | Path, *, fps: int = 10, stride: int = 2,
                     trail: int = 40) -> Path:
-    """A GIF of an episode (the `.npz` contents) with matplotlib's PillowWriter.
+    """A GIF of an episode (the `.npz` contents) at ``path`` with matplotlib's PillowWriter.
 
-    Every ``stride``-th recorded step is a frame; each robot shows a ``trail``-step tail and each
-    formation its outline. Returns the GIF written.
+    Every ``stride``-th recorded step is a frame, shown at ``fps`` frames per second; each robot
+    shows a ``trail``-step tail and each formation its outline. Returns the GIF written.
     """
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -230,7 +230,7 @@ def plot_ablation_bars(rows, path: str | Path, keys: tuple[str, ...] = ("success
     """Bar charts of an ablation table (`formctl.analysis.tables.Row` list): mean with 95 % CI whiskers.
 
     One panel per figure in ``keys``; bars grouped by configuration, coloured by condition;
-    skipped rows are left out. Returns the PNG written.
+    skipped rows are left out. Returns the PNG written at ``path``.
     """
     from formctl.analysis.tables import FIGURES
 
@@ -271,7 +271,8 @@ def plot_deviation_sweep(rows_by_gate: Mapping[str, list[dict]], path: str | Pat
     """Deviation from the guidance loop against the residual bound (saved `DeviationSweep.rows`).
 
     ``rows_by_gate`` maps a label (e.g. ``min-rule``, ``none``) to its rows. Left: worst and
-    mean largest position deviation; right: worst and mean formation-error growth.
+    mean largest position deviation; right: worst and mean formation-error growth. Returns the
+    PNG written at ``path``.
     """
     fig, (ax_d, ax_f) = plt.subplots(1, 2, figsize=(11, 4.2), dpi=110)
     for i, (label, rows) in enumerate(rows_by_gate.items()):

@@ -187,7 +187,10 @@ def _cell(s: Stat, scale: float, dec: int, ci: bool) -> str:
 
 
 def table_markdown(rows: Sequence[Row], *, ci: bool = True, keys: Sequence[str] | None = None) -> str:
-    """A Markdown table: one line per row, ``mean ± std [95 % CI]`` per figure; skipped rows say why."""
+    """A Markdown table of ``rows``: one line per row, ``mean ± std [95 % CI]`` per figure; skipped rows say why.
+
+    ``ci`` adds the interval; ``keys`` selects figures of `FIGURES` (default all).
+    """
     figs = [f for f in FIGURES if keys is None or f[0] in keys]
     head = ["configuration", "condition", "n"] + [t for _, t, _, _ in figs]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -202,7 +205,7 @@ def table_markdown(rows: Sequence[Row], *, ci: bool = True, keys: Sequence[str] 
 
 
 def table_csv(rows: Sequence[Row]) -> str:
-    """CSV: one line per row; ``<key>_mean, _std, _ci_lo, _ci_hi, _n`` per figure; ``skipped`` column."""
+    """CSV of ``rows``: one line per row; ``<key>_mean, _std, _ci_lo, _ci_hi, _n`` per figure; ``skipped`` column."""
     buf = io.StringIO()
     cols = ["configuration", "condition", "episodes", "skipped", "wall_time_s"]
     for key, *_ in FIGURES:
@@ -243,7 +246,10 @@ def verdicts_markdown(verdicts: Sequence[Verdict]) -> str:
 
 def write_table(out: Any, stem: str, rows: Sequence[Row], verdicts: Sequence[Verdict] = (),
                 meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Write ``<stem>.csv``, ``<stem>.json`` and ``<stem>.md`` into folder ``out``; returns the JSON document."""
+    """Write ``rows`` (and ``verdicts``, ``meta``) as ``<stem>.csv``, ``<stem>.json`` and ``<stem>.md`` into ``out``.
+
+    Returns the JSON document.
+    """
     from pathlib import Path
 
     out = Path(out)
