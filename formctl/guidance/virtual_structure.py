@@ -22,7 +22,7 @@ reset (one small graph search per environment and formation).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -82,6 +82,8 @@ class VirtualStructureGains:
         Ratio of the tangential to the radial part of the push (shared rotation sense).
     lag_slowdown : float
         Body speed is divided by ``1 + lag_slowdown * max slot error`` (1/m).
+    max_body_speed : float
+        Bound of the body speed after the pushes, m/s (below v_max, leaving room to track).
     heading_gain : float
         Orientation feedback toward the start orientation, 1/s.
     max_body_rate : float
@@ -105,6 +107,7 @@ class VirtualStructureGains:
     k_group: float = 1.5
     swirl: float = 1.0
     lag_slowdown: float = 4.0
+    max_body_speed: float = 1.2
     heading_gain: float = 0.5
     max_body_rate: float = 0.3
     lookahead: float = 0.2
@@ -134,7 +137,7 @@ class VirtualStructureState:
     arclength: np.ndarray
     progress: np.ndarray
     orientation: np.ndarray
-    body_velocity: np.ndarray = field(default=None)  # type: ignore[assignment]
+    body_velocity: np.ndarray
 
 
 def inflated_radii(world: World, margin: float) -> np.ndarray:
@@ -422,7 +425,7 @@ class VirtualStructureGuidance:
         v = group_guard(c, v, world, g.group_margin, g.guard)
         v = obstacle_guard(c, v, world, inflated_radii(world, g.guard_margin), g.guard)
         sp = np.linalg.norm(v, axis=-1, keepdims=True)
-        v = v * np.minimum(1.0, 1.5 * g.cruise_speed / np.maximum(sp, 1e-9))
+        v = v * np.minimum(1.0, g.max_body_speed / np.maximum(sp, 1e-9))
         rate = np.clip(g.heading_gain * wrap_angle(state.orientation - fit.angle), -g.max_body_rate, g.max_body_rate)
         return v, rate, progress
 
