@@ -132,3 +132,10 @@ def test_guidance_package_does_not_import_casadi():
 
     code = "import sys, formctl.guidance; assert 'casadi' not in sys.modules and 'control' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_default_gain_is_the_lqr_design():
+    world = build_world(paper_scenario())
+    g = VirtualStructureGuidance()
+    d = g.tracking_design(world)
+    assert d.stable and g.track_gain(world) == d.gain

@@ -29,6 +29,7 @@ import numpy as np
 from scipy.sparse.csgraph import shortest_path
 
 from formctl.dynamics import THETA, wrap_angle
+from formctl.guidance.design import TrackingDesign
 from formctl.kabsch import KabschFit, kabsch_align
 from formctl.scenario import World
 
@@ -397,6 +398,12 @@ class VirtualStructureGuidance:
         """Slot-tracking gain in use, 1/s (the LQR design unless set in the gains)."""
         g = self.gains
         return g.track_gain if g.track_gain is not None else default_track_gain(float(world.dt), float(g.lookahead))
+
+    def tracking_design(self, world: World) -> TrackingDesign:
+        """The LQR design (A, B, K, closed-loop eigenvalues) behind the default gain for ``world``'s dt."""
+        from formctl.guidance.design import DEFAULT_DESIGN, design_tracking_gains
+
+        return design_tracking_gains(**{**DEFAULT_DESIGN, "dt": float(world.dt), "lookahead": self.gains.lookahead})
 
     def reset(self, world: World, poses: np.ndarray) -> VirtualStructureState:
         """Plan the centroid paths from the Kabsch frame of ``poses`` ``(B, N, 3)``."""
