@@ -131,3 +131,23 @@ def test_bad_mismatch_and_env_options_are_refused():
     with pytest.raises(ConfigError, match="colour"):
         EnvConfig(reward={"colour": 1.0})
     assert parse_mismatch("gain_v=0.8, slip=0.1") == Mismatch(gain_v=0.8, slip=0.1)
+
+
+def test_stateful_guidance_is_reset_per_environment_and_saved():
+    """Over the virtual-structure law (stateful), restarting one env leaves the other's state alone."""
+    cfgs = [random_scenario(s) for s in (5, 6)]
+    env = FormationVecEnv(EnvConfig(guidance="virtual"), cfgs, [5, 6])
+    for _ in range(10):
+        env.step(np.zeros((2, 12, 2)))
+    before = env.gstate
+    env.reset([0], [random_scenario(7)], [7])
+    fresh = env.pipeline.guidance.reset(env.world.take([0]), env.world.start[[0]])
+    np.testing.assert_array_equal(env.gstate.progress[1], before.progress[1])
+    np.testing.assert_array_equal(env.gstate.progress[0], fresh.progress[0])
+    w = fresh.paths.shape[2]
+    np.testing.assert_array_equal(env.gstate.paths[0, :, :w], fresh.paths[0])
+    other = FormationVecEnv(EnvConfig(guidance="virtual"), [random_scenario(9)] * 2, [0, 0])
+    other.set_state(env.get_state())
+    np.testing.assert_array_equal(other.gstate.progress, env.gstate.progress)
+    act = np.zeros((2, 12, 2))
+    np.testing.assert_array_equal(env.step(act).obs, other.step(act).obs)

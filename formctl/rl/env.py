@@ -18,7 +18,7 @@ within the goal radius and is truncated at the horizon T.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from typing import Any
 
 import gymnasium as gym
@@ -240,8 +240,9 @@ class FormationVecEnv:
         self.ep_reward[index] = 0.0
         self.ep_collisions[index] = 0
         self.ep_err[index] = 0.0
-        if self.gstate is not None:  # stateful guidance: the law's reset is batch-wide
-            self.gstate = self.pipeline.guidance.reset(self.world, self.poses)
+        if self.gstate is not None:  # stateful guidance: reset only the restarted environments
+            sub = self.pipeline.guidance.reset(self.world.take(index), self.poses[index])
+            self.gstate = merge_guidance_state(self.gstate, sub, index)
         return self.observe()
 
     def step(self, action: np.ndarray) -> VecStep:
@@ -290,8 +291,14 @@ class FormationVecEnv:
 
     # ----------------------------------------------------------------- resumable state
     def get_state(self) -> dict[str, Any]:
-        """Everything that evolves (geometry, poses, counters, RNG states) as arrays and plain types."""
+        """Everything that evolves (geometry, poses, counters, RNG states, guidance state) as arrays and plain types."""
+        gstate = None
+        if self.gstate is not None:
+            if not is_dataclass(self.gstate):
+                raise StateError("get_state: the guidance state must be a dataclass of arrays to be saved")
+            gstate = {f.name: np.asarray(getattr(self.gstate, f.name)) for f in fields(self.gstate)}
         return {
+            "guidance_state": gstate,
             "goals": self.world.goals.copy(), "obstacles": self.world.obstacles.copy(), "start": self.world.start.copy(),
             "names": list(self.world.names), "goal_radius": float(self.world.goal_radius), "poses": self.poses.copy(),
             "k": self.k.copy(), "ep_reward": self.ep_reward.copy(), "ep_collisions": self.ep_collisions.copy(),
@@ -312,6 +319,33 @@ class FormationVecEnv:
         for g, s in zip(self.rngs, state["rngs"]):
             g.bit_generator.state = s
         self.gstate = self.pipeline.guidance.reset(self.world, self.poses)
+        saved = state.get("guidance_state")
+        if saved is not None and self.gstate is not None:
+            self.gstate = replace(self.gstate, **{k: np.asarray(v) for k, v in saved.items()})
+
+
+def merge_guidance_state(state: Any, sub: Any, index: Sequence[int]) -> Any:
+    """Put the state ``sub`` of environments ``index`` into the batch state ``state``.
+
+    States are dataclasses whose array fields carry the batch axis first (as every guidance
+    law's state does); arrays that differ in a later axis (e.g. a padded waypoint list) are
+    edge-padded to the larger size first, which repeats the last entry.
+    """
+    if state is None or sub is None:
+        return state
+    out = {}
+    for f in fields(state):
+        a, b = np.asarray(getattr(state, f.name)), np.asarray(getattr(sub, f.name))
+        if a.ndim == 0:
+            out[f.name] = getattr(state, f.name)
+            continue
+        shape = np.maximum(a.shape[1:], b.shape[1:])
+        a = np.pad(a, [(0, 0)] + [(0, int(m - n)) for m, n in zip(shape, a.shape[1:])], mode="edge")
+        b = np.pad(b, [(0, 0)] + [(0, int(m - n)) for m, n in zip(shape, b.shape[1:])], mode="edge")
+        a = a.copy()
+        a[list(index)] = b
+        out[f.name] = a
+    return replace(state, **out)
 
 
 def _default_scenario(seed: int) -> ScenarioConfig:

@@ -194,12 +194,16 @@ def plot_learning_curve(run: Path, window: int = 50) -> Path:
     return out
 
 
-def _np_state(state: dict[str, Any]) -> dict[str, Any]:
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v for k, v in state.items()}
+def _np_state(state: Any) -> Any:
+    if isinstance(state, dict):
+        return {k: _np_state(v) for k, v in state.items()}
+    return torch.from_numpy(np.ascontiguousarray(state)) if isinstance(state, np.ndarray) else state
 
 
-def _from_tensors(state: dict[str, Any]) -> dict[str, Any]:
-    return {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in state.items()}
+def _from_tensors(state: Any) -> Any:
+    if isinstance(state, dict):
+        return {k: _from_tensors(v) for k, v in state.items()}
+    return state.numpy() if isinstance(state, torch.Tensor) else state
 
 
 class _Run:
