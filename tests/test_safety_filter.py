@@ -245,3 +245,25 @@ def test_filter_runs_in_a_pipeline_with_a_corrector():
                     gate=ResidualGate(), safety_filter=make_central_filter(), projection=SafeKabschProjection())
     roll = simulate(world, pipe, record=False, horizon=150)
     assert roll.collisions.sum() == 0 and roll.safety_violations.sum() == 0
+
+
+@pytest.mark.parametrize("make", [make_central_filter, make_decentral_filter])
+@settings(max_examples=40)
+@given(heading=st.floats(-np.pi, np.pi), depth=st.floats(0.001, 0.2))
+def test_fallback_is_reported_exactly_when_no_speed_restores_the_margin(make, heading, depth):
+    """A robot ``depth`` inside an obstacle margin needs ``dt v cos(theta) >= gamma depth``: the filter
+    says "solved" iff some |v| <= v_max does it (closed form), and otherwise falls back, with slack."""
+    world = build_world([paper_scenario()])
+    poses = world.start.copy()
+    ox, oy, r = world.obstacles[0, 0]
+    poses[0, 0] = [ox + r + world.d_safe + PARAMS.buffer - depth, oy, heading]  # outward normal is +x
+    u = np.zeros((1, world.n_robots, 2))
+    res = make().filter(poses, u, world)
+    reach = world.dt * world.v_max * abs(np.cos(heading))
+    need = PARAMS.gamma * depth
+    assume(abs(reach - need) > 1e-6)  # away from the knife edge
+    assert bool(res.solved[0]) == (reach > need)
+    assert bool(res.fallback[0]) == (reach <= need)
+    assert (res.slack[0] > 0) == (reach <= need)
+    if reach <= need:  # the best it can do: full speed outward
+        assert res.controls[0, 0, 0] * np.cos(heading) == pytest.approx(world.v_max * abs(np.cos(heading)))
