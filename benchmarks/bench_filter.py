@@ -30,9 +30,9 @@ import time
 import numpy as np
 
 from formctl.builder import PipelineSpec, build_pipeline
-from formctl.safety.barriers import BarrierParams, central_rows
+from formctl.safety.barriers import BarrierParams, central_pattern, central_rows
 from formctl.safety.cbf_qp import TOL, make_central_filter, make_decentral_filter, row_violation
-from formctl.safety.solvers import DEFAULT_SOLVER, installed_solvers, solve_qp
+from formctl.safety.solvers import DEFAULT_SOLVER, PERSISTENT, PersistentOsqp, installed_solvers, solve_qp
 from formctl.scenario import build_world, paper_scenario, random_scenario
 from formctl.simulator import simulate
 
@@ -74,12 +74,17 @@ def best_of(fn, instances, repeat: int) -> np.ndarray:
 def raw_violation(solver: str, instances, params: BarrierParams, options: dict | None = None) -> float:
     """Largest row violation of the backend's unchecked answer to the hard QP, metres."""
     worst = 0.0
+    pers = None
     for wb, p, u in instances:
         rows = central_rows(p, wb, params)
         v = np.clip(u[0, :, 0], -wb.v_max, wb.v_max)
         n = len(v)
         lb, ub = np.full(n, -wb.v_max), np.full(n, wb.v_max)
-        if options is None:
+        if solver in PERSISTENT:
+            pers = pers or PersistentOsqp(central_pattern(wb, params), wb.v_max)
+            res = pers.solve(0, rows.A[0], rows.b[0], np.ones(len(rows.b[0]), dtype=bool), v)
+            x = res.x if res.found else None
+        elif options is None:
             res = solve_qp(solver, np.eye(n), -v, -rows.A[0], -rows.b[0], lb, ub)
             x = res.x if res.found else None
         else:

@@ -185,3 +185,16 @@ def test_compiled_rows_equal_the_numpy_reference(seed, workspace):
     lo, hi, bad = _interval(d.A, d.b, world.v_max)
     np.testing.assert_array_equal(feasible, (lo <= hi + 1e-6) & ~bad)
     np.testing.assert_allclose(out, np.clip(v, lo, np.maximum(lo, hi)), atol=1e-12)
+
+
+@given(st.integers(0, 10_000), st.booleans())
+def test_structural_pattern_covers_every_coefficient(seed, workspace):
+    from formctl.safety.barriers import central_pattern
+
+    world = build_world([paper_scenario(), random_scenario(3)])
+    params = BarrierParams(workspace=workspace)
+    rows = central_rows(_random_poses(world, seed), world, params)
+    pattern = central_pattern(world, params)
+    assert pattern.shape == rows.A.shape[1:]
+    assert not np.any((rows.A != 0) & ~pattern)
+    assert pattern.sum() < pattern.size / 3  # sparse: what a set-up-once sparse backend relies on

@@ -47,6 +47,7 @@ __all__ = [
     "central_rows",
     "decentral_rows",
     "barrier_values",
+    "central_pattern",
 ]
 
 _EPS = 1e-12
@@ -280,6 +281,27 @@ def central_rows(poses: np.ndarray, world: World, params: BarrierParams) -> Barr
     h = np.concatenate(parts_h, axis=1)
     kind = np.concatenate([np.full(p.shape[1], k) for p, k in zip(parts_h, kinds)])
     return BarrierRows(A=A, b=-gamma * h, h=h, kind=kind)
+
+
+def central_pattern(world: World, params: BarrierParams) -> np.ndarray:
+    """Structural non-zeros of `central_rows`' ``A``, ``(R, N)`` bool, for ``world`` and ``params``.
+
+    Fixed for a given robot/obstacle/formation count, so a sparse QP can be set up once and only its
+    values updated (a coefficient can be zero by accident, e.g. a heading normal to a gradient).
+    """
+    n, lo = world.n_robots, world.obstacles.shape[1]
+    fs = world.formations
+    iu = _pair_index(n)
+    parts = [np.zeros((len(iu[0]), n), dtype=bool)]
+    parts[0][np.arange(len(iu[0])), iu[0]] = True
+    parts[0][np.arange(len(iu[0])), iu[1]] = True
+    parts.append(np.repeat(np.eye(n, dtype=bool), lo, axis=0))
+    gu = _pair_index(fs.n_formations)
+    member = fs.onehot.T > 0  # (M, N)
+    parts.append(member[gu[0]] | member[gu[1]])
+    if params.workspace:
+        parts.append(np.repeat(np.eye(n, dtype=bool), 4, axis=0))
+    return np.concatenate(parts, axis=0)
 
 
 def decentral_rows(poses: np.ndarray, world: World, params: BarrierParams, sensing_radius: float) -> BarrierRows:

@@ -42,9 +42,10 @@ from formctl.pipeline import FilterResult
 from formctl.safety._kernels import central_rows_kernel, decentral_interval_kernel, steer_kernel
 from formctl.safety.barriers import (
     BarrierParams,
+    central_pattern,
     decentral_rows,
 )
-from formctl.safety.solvers import check_solver, solve_qp
+from formctl.safety.solvers import PERSISTENT, PersistentOsqp, check_solver, solve_qp
 from formctl.scenario import World
 
 __all__ = [
@@ -133,7 +134,8 @@ class CentralCbfFilter:
     Parameters
     ----------
     solver : str
-        Installed qpsolvers backend.
+        Installed qpsolvers backend, or ``osqp-persistent`` (OSQP set up once per environment,
+        then updated and warm-started; `formctl.safety.solvers.PersistentOsqp`).
     params : BarrierParams
     slack_penalty : float
         Weight of the squared slack in the relaxed problem (dimensionless per m^2).
@@ -150,6 +152,7 @@ class CentralCbfFilter:
     name: str = "central"
     qp_seconds: float = field(default=0.0, init=False, repr=False)
     _warm: np.ndarray | None = field(default=None, init=False, repr=False)
+    _persistent: PersistentOsqp | None = field(default=None, init=False, repr=False)
 
     def filter(self, poses: np.ndarray, controls: np.ndarray, world: World) -> FilterResult:
         """Certify ``controls (B, N, 2)`` at ``poses (B, N, 3)``; see the module docstring."""
@@ -170,7 +173,10 @@ class CentralCbfFilter:
         for e in touched:
             Ae, be = A[e], b[e]
             keep = needed[e]
-            res = solve_qp(self.solver, eye, -v[e], -Ae[keep], -be[keep], lb, ub, initvals=self._warm[e])
+            if self.solver in PERSISTENT:
+                res = self._persistent_for(world, A.shape[1:]).solve(int(e), Ae, be, keep, v[e])
+            else:
+                res = solve_qp(self.solver, eye, -v[e], -Ae[keep], -be[keep], lb, ub, initvals=self._warm[e])
             self.qp_seconds += res.seconds
             if res.found:
                 x = np.clip(res.x, -vmax, vmax)
@@ -197,6 +203,12 @@ class CentralCbfFilter:
             solve_time=time.perf_counter() - t0,
         )
 
+    def _persistent_for(self, world: World, shape: tuple[int, int]) -> PersistentOsqp:
+        """The set-up-once OSQP workspaces, rebuilt only when the row structure changes."""
+        if self._persistent is None or self._persistent.shape != shape:
+            self._persistent = PersistentOsqp(central_pattern(world, self.params), world.v_max)
+        return self._persistent
+
     def _relaxed(self, A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, vmax: float) -> np.ndarray:
         """Slack-relaxed solve for one environment, else braking; returns ``v (N,)``."""
         n = len(v)
@@ -212,7 +224,8 @@ class CentralCbfFilter:
             P = np.diag(np.r_[np.ones(n), self.slack_penalty])
             q = np.r_[-v, 0.0]
             smax = max(float(b[soft].max()), 0.0) + 1.0
-            res = solve_qp(self.solver, P, q, G, hv, np.r_[np.full(n, -vmax), 0.0], np.r_[np.full(n, vmax), smax])
+            backend = "osqp" if self.solver in PERSISTENT else self.solver
+            res = solve_qp(backend, P, q, G, hv, np.r_[np.full(n, -vmax), 0.0], np.r_[np.full(n, vmax), smax])
             if res.found:
                 x = np.clip(res.x[:n], -vmax, vmax)
                 viol = row_violation(A, b, x)
@@ -327,7 +340,7 @@ class DecentralCbfFilter:
             i, k = np.nonzero(np.isfinite(b[e]) & (A[e] != 0))
             G = np.zeros((len(i), n))
             G[np.arange(len(i)), i] = -A[e, i, k]
-            res = solve_qp(self.solver, eye, -v[e], G, -b[e, i, k], lb, ub)
+            res = solve_qp("osqp" if self.solver in PERSISTENT else self.solver, eye, -v[e], G, -b[e, i, k], lb, ub)
             self.qp_seconds += res.seconds
             if res.found:
                 out[e] = np.clip(res.x, -vmax, vmax)

@@ -17,7 +17,17 @@ import scipy.sparse as sp
 
 from formctl.errors import SolverNotFoundError
 
-__all__ = ["BACKENDS", "DEFAULT_SOLVER", "PREFERENCE", "installed_solvers", "check_solver", "QpResult", "solve_qp"]
+__all__ = [
+    "BACKENDS",
+    "DEFAULT_SOLVER",
+    "PREFERENCE",
+    "PERSISTENT",
+    "installed_solvers",
+    "check_solver",
+    "QpResult",
+    "solve_qp",
+    "PersistentOsqp",
+]
 
 
 @dataclass(frozen=True)
@@ -52,11 +62,16 @@ BACKENDS: dict[str, Backend] = {
 PREFERENCE = ("daqp", "quadprog", "proxqp", "piqp", "clarabel", "osqp", "highs", "cvxopt", "scs")
 
 
+#: Backends kept alive between steps (set up once, then updated and warm-started), outside qpsolvers.
+PERSISTENT = ("osqp-persistent",)
+
+
 def installed_solvers() -> list[str]:
-    """Names of the qpsolvers backends installed here."""
+    """Names of the qpsolvers backends installed here (plus ``osqp-persistent`` when OSQP is)."""
     import qpsolvers
 
-    return list(qpsolvers.available_solvers)
+    have = list(qpsolvers.available_solvers)
+    return have + (["osqp-persistent"] if "osqp" in have else [])
 
 
 def _default() -> str:
@@ -159,3 +174,63 @@ def solve_qp(
     except Exception:  # noqa: BLE001 - any backend failure becomes "not found"; the filter falls back
         x, found = None, False
     return QpResult(x=None if x is None else np.asarray(x, float), found=found, seconds=time.perf_counter() - t0)
+
+
+class PersistentOsqp:
+    """One OSQP workspace per environment for the filter's QP, set up once and then updated.
+
+    The constraint matrix ``[A; I]`` has a fixed sparsity (``pattern`` plus the speed box), so
+    each step only its values, the linear cost and the row bounds change; OSQP then reuses its
+    setup and warm-starts from its previous primal-dual solution. Rows not needed this step get
+    an infinite lower bound instead of being removed, which keeps the structure fixed.
+
+    Parameters
+    ----------
+    pattern : ndarray of bool, shape (R, N)
+        Structural non-zeros of the barrier rows (`formctl.safety.barriers.central_pattern`).
+    v_max : float
+        Speed bound, m/s.
+    """
+
+    SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 20000, "verbose": False}
+
+    def __init__(self, pattern: np.ndarray, v_max: float) -> None:
+        r, n = pattern.shape
+        self.shape = (r, n)
+        full = np.vstack([pattern, np.eye(n, dtype=bool)])
+        csc = sp.csc_matrix(full.astype(float))
+        csc.sort_indices()
+        self._indptr, self._indices = csc.indptr.copy(), csc.indices.copy()
+        self._rows = csc.indices
+        self._cols = np.repeat(np.arange(n), np.diff(csc.indptr))
+        self._lbox, self._ubox = np.full(n, -v_max), np.full(n, v_max)
+        self._P = sp.csc_matrix(np.triu(np.eye(n)))
+        self._work: dict[int, Any] = {}
+
+    def solve(self, key: int, A: np.ndarray, b: np.ndarray, needed: np.ndarray, v: np.ndarray) -> QpResult:
+        """Solve ``min 1/2 ||x - v||^2  s.t.  A x >= b (needed rows), |x| <= v_max`` for environment ``key``.
+
+        ``A (R, N)``, ``b (R,)``, ``needed (R,)`` bool, ``v (N,)``.
+        """
+        import osqp
+
+        n = self.shape[1]
+        data = np.vstack([A, np.eye(n)])[self._rows, self._cols]
+        lo = np.concatenate([np.where(needed, b, -np.inf), self._lbox])
+        hi = np.concatenate([np.full(len(b), np.inf), self._ubox])
+        t0 = time.perf_counter()
+        try:
+            work = self._work.get(key)
+            if work is None:
+                work = osqp.OSQP()
+                mat = sp.csc_matrix((data, self._indices, self._indptr), shape=(len(lo), n))
+                work.setup(P=self._P, q=-v, A=mat, l=lo, u=hi, **self.SETTINGS)
+                self._work[key] = work
+            else:
+                work.update(q=-v, l=lo, u=hi, Ax=data)
+            res = work.solve(raise_error=False)
+            ok = str(getattr(res.info, "status", "")).lower() == "solved" and res.x is not None
+            x = np.asarray(res.x, float) if ok and np.all(np.isfinite(res.x)) else None
+        except Exception:  # noqa: BLE001 - any backend failure becomes "not found"; the filter falls back
+            x = None
+        return QpResult(x=x, found=x is not None, seconds=time.perf_counter() - t0)
