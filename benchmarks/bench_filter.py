@@ -208,7 +208,7 @@ def main() -> None:
         make_decentral_filter().filter(p, u, wb)
 
     print("\ncentralised filter, per step (us, median / p99)")
-    print(f"{'solver':10s} {'all steps':>19s} {'active steps':>19s} {'backend median':>14s} {'raw max viol':>13s}")
+    print(f"{'solver':15s} {'all steps':>19s} {'active steps':>19s} {'backend median':>14s} {'raw max viol':>13s}")
     table = {}
     for solver in installed_solvers():
         filt = make_central_filter(solver)
@@ -217,7 +217,7 @@ def main() -> None:
         viol = raw_violation(solver, act, params)
         table[solver] = (t_all, t_act)
         flag = "" if viol <= TOL else "  > 1e-6"
-        print(f"{solver:10s} {us(t_all)} {us(t_act)} {np.median(qp) * 1e6:14.1f} {viol:13.2e}{flag}")
+        print(f"{solver:15s} {us(t_all)} {us(t_act)} {np.median(qp) * 1e6:14.1f} {viol:13.2e}{flag}")
     if "osqp" in installed_solvers():
         loose = raw_violation("osqp", act, params, options={})
         print(f"(osqp with its default tolerances: raw max violation {loose:.2e} m; the filter re-checks and falls back)")
@@ -225,11 +225,11 @@ def main() -> None:
     print("\ndecentralised filter, per step (us, median / p99)")
     t_all, _ = time_filter(make_decentral_filter(), inst, args.repeat)
     t_act, _ = time_filter(make_decentral_filter(), act, args.repeat)
-    print(f"{'exact':10s} {us(t_all)} {us(t_act)}")
+    print(f"{'exact':15s} {us(t_all)} {us(t_act)}")
     for solver in installed_solvers():
         filt = make_decentral_filter(solver)
         t_act2, qp = time_filter(filt, act, args.repeat)
-        print(f"{solver:10s} {'':19s} {us(t_act2)} {np.median(qp) * 1e6:14.1f}")
+        print(f"{solver:15s} {'':19s} {us(t_act2)} {np.median(qp) * 1e6:14.1f}")
 
     print("\nbaselines on the active steps, cold (us, median / p99) and ratio of medians to "
           f"the default central filter ({DEFAULT_SOLVER})")

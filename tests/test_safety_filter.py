@@ -267,3 +267,12 @@ def test_fallback_is_reported_exactly_when_no_speed_restores_the_margin(make, he
     assert (res.slack[0] > 0) == (reach <= need)
     if reach <= need:  # the best it can do: full speed outward
         assert res.controls[0, 0, 0] * np.cos(heading) == pytest.approx(world.v_max * abs(np.cos(heading)))
+
+
+def test_filtered_rollouts_are_seeded_deterministic():
+    world = build_world([paper_scenario(), random_scenario(2)])
+    pipe = build_pipeline(PipelineSpec(filter="central", projection="safe-state", noise=True))
+    a = simulate(world, pipe, rng=[np.random.default_rng(s) for s in (1, 2)], horizon=60)
+    b = simulate(world, pipe, rng=[np.random.default_rng(s) for s in (1, 2)], horizon=60)
+    np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_array_equal(a.controls, b.controls)
