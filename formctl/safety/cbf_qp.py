@@ -122,7 +122,7 @@ def _central_kernel_rows(
     return A, h, needed, margin
 
 
-def _fast_split(rows_h: np.ndarray) -> np.ndarray:
+def _violated(rows_h: np.ndarray) -> np.ndarray:
     """Rows already violated at the current state (they may take slack)."""
     return rows_h < 0.0
 
@@ -212,7 +212,7 @@ class CentralCbfFilter:
     def _relaxed(self, A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, vmax: float) -> np.ndarray:
         """Slack-relaxed solve for one environment, else braking; returns ``v (N,)``."""
         n = len(v)
-        soft = _fast_split(h)
+        soft = _violated(h)
         hard = ~soft & _box_needed(A, b, vmax)
         brake = np.zeros(n)
         worst_brake = row_violation(A, b, brake).max(initial=0.0)
