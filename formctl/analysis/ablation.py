@@ -198,6 +198,16 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
     else:
         out.append(skipped(claim, "full", "guidance-only"))
 
+    claim = "(formctl) The residual shortens the time to goal"
+    if full and go:
+        ta, tb, p = compare(full, go, "time_to_goal")
+        ok = ta < tb and p < alpha
+        out.append(Verdict(claim, "supported" if ok else "not supported",
+                           f"time to goal {ta:.1f} s (full) vs {tb:.1f} s (guidance only), over successes, Welch p={p:.2g}",
+                           p))
+    else:
+        out.append(skipped(claim, "full", "guidance-only"))
+
     claim = "TD3 outperforms DDPG (higher success rate)"
     td3 = ddpg = None
     for r in rows:

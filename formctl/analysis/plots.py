@@ -126,7 +126,7 @@ def plot_learning_curves(runs: Mapping[str, str | Path], path: str | Path, *, wi
     path : path
         PNG to write.
     window : int
-        Moving-average window over training episodes.
+        Smallest moving-average window over training episodes (long runs use 1 % of their length).
 
     Returns
     -------
@@ -139,16 +139,18 @@ def plot_learning_curves(runs: Mapping[str, str | Path], path: str | Path, *, wi
         steps = np.array([r["env_steps"] for r in log], float)
         reward = np.array([r["reward"] for r in log], float)
         succ = np.array([float(r["success"]) for r in log])
-        ax_r.plot(steps, reward, color=col, alpha=0.15, lw=0.8)
-        ax_r.plot(steps, _smooth(reward, window), color=col, lw=1.8, label=label)
+        win = max(window, len(log) // 100)
+        ax_r.plot(steps, reward, color=col, alpha=0.1, lw=0.5)
+        ax_r.plot(steps, _smooth(reward, win), color=col, lw=1.8, label=f"{label} ({win}-episode mean)")
         ev_path = Path(folder) / "eval.jsonl"
         if ev_path.exists() and ev_path.stat().st_size:
             ev = read_jsonl(ev_path)
             ax_s.plot([r["env_steps"] for r in ev], [100 * r["success_rate"] for r in ev], "o-", color=col,
                       label=f"{label} (eval)")
-        ax_s.plot(steps, 100 * _smooth(succ, window), color=col, lw=1.2, ls="--", alpha=0.8, label=f"{label} (train)")
+        ax_s.plot(steps, 100 * _smooth(succ, win), color=col, lw=1.2, ls="--", alpha=0.8,
+                  label=f"{label} (train, {win}-episode mean)")
     ax_r.set_xlabel("environment steps")
-    ax_r.set_ylabel(f"episode reward ({window}-episode mean)")
+    ax_r.set_ylabel("episode reward")
     ax_r.set_title("(a) average reward")
     ax_s.set_xlabel("environment steps")
     ax_s.set_ylabel("success rate [%]")
