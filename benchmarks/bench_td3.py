@@ -29,19 +29,18 @@ def fill(buf: ReplayBuffer, n: int, rng: np.random.Generator) -> None:
             (rng.random(n) < 0.01).astype(np.float32))
 
 
-def bench_library(cfg: AlgoConfig, buf: ReplayBuffer, n: int) -> float:
+def library_stepper(cfg: AlgoConfig, buf: ReplayBuffer):  # noqa: ANN201
     torch.manual_seed(0)
     agent = Agent(cfg)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
-    for _ in range(50):
+
+    def step(i: int) -> None:
         update(agent, buf.sample(cfg.batch_size, rng), gen)
-    t = time.perf_counter()
-    for _ in range(n):
-        update(agent, buf.sample(cfg.batch_size, rng), gen)
-    return n / (time.perf_counter() - t)
+
+    return step
 
 
-def bench_bare(cfg: AlgoConfig, buf: ReplayBuffer, n: int) -> float:
+def bare_stepper(cfg: AlgoConfig, buf: ReplayBuffer):  # noqa: ANN201
     torch.manual_seed(0)
     ref = Agent(cfg)  # only to build the same architecture; everything below is plain torch
     actor, q1, q2 = ref.actor.net, ref.critics.qs[0], ref.critics.qs[1]
@@ -76,10 +75,12 @@ def bench_bare(cfg: AlgoConfig, buf: ReplayBuffer, n: int) -> float:
                     for p, tp in zip(net.parameters(), tgt.parameters()):
                         tp.mul_(1 - cfg.tau).add_(p, alpha=cfg.tau)
 
-    for i in range(50):
-        step(i)
+    return step
+
+
+def timed(step, start: int, n: int) -> float:  # noqa: ANN001
     t = time.perf_counter()
-    for i in range(n):
+    for i in range(start, start + n):
         step(i)
     return n / (time.perf_counter() - t)
 
@@ -104,14 +105,21 @@ def main() -> None:
     cfg = AlgoConfig()
     buf = ReplayBuffer(200_000)
     fill(buf, 200_000, np.random.default_rng(0))
-    bare, lib = [], []
-    for _ in range(3):  # interleaved repeats, best of three, to damp noise from a shared machine
-        bare.append(bench_bare(cfg, buf, args.updates))
-        lib.append(bench_library(cfg, buf, args.updates))
-    b, lbest = max(bare), max(lib)
-    print(f"TD3 updates/s (batch {cfg.batch_size}, 2x{cfg.hidden[0]} nets, 1 thread): "
-          f"bare torch {b:.0f}, formctl {lbest:.0f}; formctl/bare = {lbest / b:.3f} "
-          f"(overhead {100 * (b / lbest - 1):.1f} %, target < 20 %)")
+    bare, lib = bare_stepper(cfg, buf), library_stepper(cfg, buf)
+    timed(bare, 0, 50), timed(lib, 0, 50)  # warm-up
+    # Short interleaved blocks, so that load from other processes hits both loops alike; the
+    # median of the per-block ratios is the figure.
+    block, rounds = 100, max(1, args.updates // 100)
+    rb, rl = [], []
+    for r in range(rounds):
+        start = 50 + r * block
+        rb.append(timed(bare, start, block))
+        rl.append(timed(lib, start, block))
+    ratio = float(np.median(np.array(rl) / np.array(rb)))
+    b, lbest = float(np.median(rb)), float(np.median(rl))
+    print(f"TD3 updates/s (batch {cfg.batch_size}, 2x{cfg.hidden[0]} nets, 1 thread, median of {rounds} blocks): "
+          f"bare torch {b:.0f}, formctl {lbest:.0f}; formctl/bare = {ratio:.3f} "
+          f"(overhead {100 * (1 / ratio - 1):.1f} %, target < 20 %)")
     for n in (1, 16, 64):
         print(f"environment transitions/s, {n:3d} envs x 12 robots (paper guidance + gate + Kabsch + reward + obs): "
               f"{bench_env(n, args.env_steps if n > 1 else 4 * args.env_steps):.0f}")

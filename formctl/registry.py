@@ -31,6 +31,7 @@ PROJECTIONS: dict[str, str] = {
 CONTROLLERS: dict[str, str] = {
     "residual-td3": "formctl.rl.residual:load_shipped_td3",
     "residual-ddpg": "formctl.rl.residual:load_shipped_ddpg",
+    "residual-td3-virtual": "formctl.rl.residual:load_shipped_td3_virtual",
     "random": "formctl.correctors:RandomResidual",
     "zero": "formctl.correctors:ZeroResidual",
 }

@@ -13,6 +13,7 @@ from formctl.rl.residual import (
     load_corrector,
     load_shipped_ddpg,
     load_shipped_td3,
+    load_shipped_td3_virtual,
     save_policy,
     shipped_path,
 )
@@ -96,13 +97,15 @@ def test_wrong_architecture_is_refused(tmp_path):
         load_corrector(path)
 
 
-@pytest.mark.parametrize("loader,algo", [(load_shipped_td3, "td3"), (load_shipped_ddpg, "ddpg")])
+@pytest.mark.parametrize(
+    "loader,algo", [(load_shipped_td3, "td3"), (load_shipped_ddpg, "ddpg"), (load_shipped_td3_virtual, "td3_virtual")]
+)
 def test_shipped_policies_load_weights_only_and_are_small(loader, algo):
     path = shipped_path(algo)
     assert path.stat().st_size < 500_000
     torch.load(path, weights_only=True)
     pol = loader()
-    assert pol.name == f"residual-{algo}" and pol.meta["algo"] == algo
+    assert pol.name == f"residual-{algo.replace('_', '-')}" and pol.meta["algo"] == algo.split("_")[0]
     world = build_world(random_scenario(10_000))
     r = pol.residual(world.start, world, np.zeros((1, 12, 2)))
     assert r.shape == (1, 12, 2) and np.isfinite(r).all()

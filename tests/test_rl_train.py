@@ -10,7 +10,7 @@ from formctl.cli import main as cli
 from formctl.errors import CheckpointError, ConfigError
 from formctl.rl.env import EnvConfig
 from formctl.rl.residual import load_checkpoint_file, load_corrector
-from formctl.rl.td3 import AlgoConfig
+from formctl.rl.td3 import Agent, AlgoConfig, ReplayBuffer
 from formctl.rl.train import TrainConfig, goal_radius_at, train
 
 LOG_KEYS = {"episode", "env_steps", "reward", "success", "goal_radius", "critic_loss", "actor_loss", "wall_time"}
@@ -140,22 +140,38 @@ def test_cli_train_then_eval(tmp_path, capsys):
     assert cli(["train", "--controller", "random", "--out", str(tmp_path / "x")]) == 2
 
 
+def td_error(agent, batch):
+    with torch.no_grad():
+        q2 = agent.critics_target(batch.next_obs, agent.actor_target(batch.next_obs)).min(0).values
+        y = batch.rew + agent.cfg.gamma * (1 - batch.done) * q2
+        return float(((agent.critics(batch.obs, batch.act) - y) ** 2).mean())
+
+
 @pytest.mark.slow
 def test_short_training_learns(tmp_path):
-    """A real (two-minute) TD3 run: the critic's loss falls and the evaluated return beats a random policy."""
+    """A real (about a minute) TD3 run: the critic's loss falls and the evaluated return beats both a
+    random residual and the untrained policy (which is the guidance law alone) on unseen scenarios."""
     from formctl.correctors import RandomResidual
     from formctl.rl.train import evaluate_policy
 
     cfg = TrainConfig(
-        algo=AlgoConfig(warmup=2000, batch_size=128, buffer_size=200_000, hidden=(64, 64), actor_warmup=500),
-        env=EnvConfig(horizon=120), episodes=160, num_envs=16, eval_every=80, eval_episodes=8, checkpoint_every=80,
-        seed=1,
+        algo=AlgoConfig(warmup=2000, batch_size=128, buffer_size=200_000, hidden=(64, 64), actor_warmup=300,
+                        action_l2=0.1),
+        env=EnvConfig(horizon=100), episodes=700, num_envs=16, eval_every=700, eval_episodes=16,
+        checkpoint_every=700, seed=1, goal_radius_start=0.18,
     )
     train(cfg, tmp_path, progress=False)
-    log = _lines(tmp_path / "log.jsonl")
-    losses = [r["critic_loss"] for r in log if r["critic_loss"] is not None]
-    assert np.mean(losses[-20:]) < np.mean(losses[:20])
-    seeds = [cfg.eval_seed + i for i in range(cfg.eval_episodes)]
+    # The critic has learned: its TD error on its own replay data is far below an untrained critic's.
+    state = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    buf = ReplayBuffer(cfg.algo.buffer_size)
+    buf.load_state(state["buffer"])
+    batch = buf.sample(4096, np.random.default_rng(0))
+    trained_agent, fresh = Agent(cfg.algo), Agent(cfg.algo)
+    trained_agent.load_training_state(state["agent"])
+    assert td_error(trained_agent, batch) < 0.5 * td_error(fresh, batch)
+    seeds = [cfg.eval_seed + 100 + i for i in range(16)]  # not the run's own evaluation set
     trained = evaluate_policy(load_corrector(tmp_path / "checkpoint.pt"), cfg.env, seeds)
+    untrained = evaluate_policy(None, cfg.env, seeds)
     random = evaluate_policy(RandomResidual(bound=1.0, seed=0), cfg.env, seeds)
     assert trained["mean_reward"] > random["mean_reward"]
+    assert trained["mean_reward"] > untrained["mean_reward"]

@@ -37,6 +37,7 @@ __all__ = [
     "load_corrector",
     "load_shipped_td3",
     "load_shipped_ddpg",
+    "load_shipped_td3_virtual",
     "shipped_path",
 ]
 
@@ -152,7 +153,7 @@ def load_corrector(path: str | Path, name: str | None = None) -> ResidualPolicy:
 
 
 def shipped_path(algo: str) -> Path:
-    """Path of the policy shipped inside the package for ``td3`` or ``ddpg``."""
+    """Path of the policy shipped inside the package: ``td3``, ``ddpg`` or ``td3_virtual``."""
     return Path(str(resources.files("formctl") / "policies" / f"residual_{algo}.pt"))
 
 
@@ -164,3 +165,8 @@ def load_shipped_td3() -> ResidualPolicy:
 def load_shipped_ddpg() -> ResidualPolicy:
     """The shipped residual DDPG policy (trained over the paper's guidance law; see docs/rl.md)."""
     return load_corrector(shipped_path("ddpg"), name="residual-ddpg")
+
+
+def load_shipped_td3_virtual() -> ResidualPolicy:
+    """The shipped residual TD3 policy trained over the virtual-structure guidance (``--guidance virtual``)."""
+    return load_corrector(shipped_path("td3_virtual"), name="residual-td3-virtual")

@@ -162,6 +162,10 @@ class Critics(nn.Module):
         x = torch.cat([obs * self.obs_scale, act], dim=-1)
         return torch.stack([q(x).squeeze(-1) for q in self.qs])
 
+    def first(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """``Q_1(o, a)``, shape ``(batch,)`` (the critic the actor ascends)."""
+        return self.qs[0](torch.cat([obs * self.obs_scale, act], dim=-1)).squeeze(-1)
+
 
 class Agent(nn.Module):
     """Networks, their targets and optimisers (everything `update` changes)."""
@@ -304,17 +308,13 @@ def update(agent: Agent, batch: Batch, generator: torch.Generator) -> tuple[floa
     agent.n_updates += 1
     actor_loss = None
     if agent.n_updates % cfg.policy_delay == 0 and agent.n_updates > cfg.actor_warmup:
-        for p in agent.critics.parameters():
-            p.requires_grad_(False)
         a = agent.actor(batch.obs)
-        loss = -agent.critics(batch.obs, a)[0].mean()
+        loss = -agent.critics.first(batch.obs, a).mean()
         if cfg.action_l2 > 0:
             loss = loss + cfg.action_l2 * (a**2).mean()
         agent.actor_opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.backward()  # also fills critic grads; the next critic update clears them before its backward
         agent.actor_opt.step()
-        for p in agent.critics.parameters():
-            p.requires_grad_(True)
         actor_loss = loss.item()
     if agent.n_updates % cfg.policy_delay == 0:
         _soft_update(agent.actor_target, agent.actor, cfg.tau)
