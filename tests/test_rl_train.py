@@ -175,3 +175,39 @@ def test_short_training_learns(tmp_path):
     random = evaluate_policy(RandomResidual(bound=1.0, seed=0), cfg.env, seeds)
     assert trained["mean_reward"] > random["mean_reward"]
     assert trained["mean_reward"] > untrained["mean_reward"]
+
+
+def test_sigkill_mid_training_then_resume_reproduces_the_uninterrupted_run(tmp_path):
+    """A real ``kill -9`` of ``formctl train`` at an arbitrary moment, then ``--resume``."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = ["train", "--algo", "td3", "--episodes", "8", "--batch", "2", "--warmup", "100", "--hidden", "16,16",
+            "--buffer-size", "20000", "--eval-every", "4", "--eval-episodes", "2", "--checkpoint-every", "1",
+            "--actor-warmup", "100", "--action-l2", "0.1", "--seed", "3", "--no-progress"]
+    full = tmp_path / "full"
+    assert cli([*args, "--out", str(full)]) == 0
+
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "formctl.cli", *args, "--out", str(cut)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 120
+    while not (cut / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.2)  # somewhere between checkpoints
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert load_checkpoint_file(cut / "checkpoint.pt")["counters"]["episodes_done"] < 8
+    assert cli(["train", "--resume", str(cut), "--no-progress"]) == 0
+
+    a, b = load_checkpoint_file(full / "checkpoint.pt"), load_checkpoint_file(cut / "checkpoint.pt")
+    assert a["counters"] == {**b["counters"], "wall": a["counters"]["wall"]}
+    for key in ("actor", "critics", "actor_target", "critics_target"):
+        for name, t in a["agent"][key].items():
+            assert torch.equal(t, b["agent"][key][name]), (key, name)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
+    assert strip(_lines(full / "log.jsonl")) == strip(_lines(cut / "log.jsonl"))
