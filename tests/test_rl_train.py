@@ -138,6 +138,8 @@ def test_cli_train_then_eval(tmp_path, capsys):
     assert "success %" in capsys.readouterr().out
     assert cli(["eval", "paper", "--episodes", "2", "--out", str(tmp_path / "g"), "--mismatch", "bogus=1"]) == 2
     assert cli(["train", "--controller", "random", "--out", str(tmp_path / "x")]) == 2
+    assert cli(["train", "--reward", "obstacle", "--out", str(tmp_path / "y")]) == 2
+    assert cli(["train", "--reward", "colour=1", "--out", str(tmp_path / "z")]) == 2
 
 
 def td_error(agent, batch):

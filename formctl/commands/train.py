@@ -20,6 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(episodes=2000, batch=16)
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its checkpoint")
     p.add_argument("--mismatch", default=None, help="model mismatch, e.g. gain_v=0.8,bias_omega=0.1,slip=0.2")
+    p.add_argument("--reward", default=None, help="reward weights of Eq. (8), e.g. obstacle=5,robot_collision=5")
     p.add_argument("--residual-scale", type=float, default=1.0, help="residual bound as a fraction of (v_max, omega_max)")
     p.add_argument("--action-l2", type=float, default=0.0, help="weight of mean(a^2) in the actor loss")
     p.add_argument("--actor-warmup", type=int, default=0, help="critic-only updates before the actor learns")
@@ -48,10 +49,19 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - TrainConfig (imported l
         hidden = tuple(int(h) for h in args.hidden.split(","))
     except ValueError:
         raise ConfigError(f"--hidden: expected comma-separated integers, got {args.hidden!r}") from None
+    reward: dict[str, float] = {}
+    for item in (args.reward.split(",") if args.reward else []):
+        key, sep, val = item.partition("=")
+        try:
+            reward[key.strip()] = float(val)
+        except ValueError:
+            raise ConfigError(f"--reward: {item!r} is not KEY=NUMBER") from None
+        if not sep:
+            raise ConfigError(f"--reward: {item!r} is not KEY=NUMBER")
     env = EnvConfig(
         guidance=args.guidance, filter=args.filter, solver=args.solver, projection=args.projection, alpha=args.alpha,
         gate=args.gate, noise=args.noise, mismatch=parse_mismatch(args.mismatch).as_dict() if args.mismatch else {},
-        residual_scale=args.residual_scale,
+        residual_scale=args.residual_scale, reward=reward,
     )
     algo = AlgoConfig.preset(
         args.algo, warmup=args.warmup, hidden=hidden, updates_per_step=args.updates_per_step,
