@@ -39,7 +39,7 @@ from formctl.metrics import (
 )
 from formctl.pipeline import Pipeline
 from formctl.rl.mismatch import Mismatch, MismatchPlant
-from formctl.rl.observations import OBS_DIM, local_observations, observation_bounds
+from formctl.rl.observations import local_observations, observation_bounds
 from formctl.safety.gate import ConstantGate, ResidualGate
 from formctl.scenario import ScenarioConfig, World, build_world, random_scenario
 
@@ -471,4 +471,3 @@ class MultiFormationParallelEnv(_ParallelEnv):  # type: ignore[misc,valid-type]
 if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="formctl.rl.env:MultiFormationEnv")
 
-_ = OBS_DIM
