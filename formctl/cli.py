@@ -11,7 +11,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from formctl.errors import ConfigError, FormctlError, SolverNotFoundError
+from formctl.errors import CheckpointError, ConfigError, FormctlError, SolverNotFoundError
 
 __all__ = ["main", "SUBCOMMANDS"]
 
@@ -57,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, SolverNotFoundError, FileNotFoundError) as exc:
+    except (ConfigError, CheckpointError, SolverNotFoundError, FileNotFoundError) as exc:
         print(f"formctl: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

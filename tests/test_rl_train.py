@@ -140,6 +140,10 @@ def test_cli_train_then_eval(tmp_path, capsys):
     assert cli(["train", "--controller", "random", "--out", str(tmp_path / "x")]) == 2
     assert cli(["train", "--reward", "obstacle", "--out", str(tmp_path / "y")]) == 2
     assert cli(["train", "--reward", "colour=1", "--out", str(tmp_path / "z")]) == 2
+    junk = tmp_path / "junk.pt"
+    junk.write_text("junk\n")
+    assert cli(["eval", str(junk), "--episodes", "1", "--out", str(tmp_path / "j")]) == 2
+    assert "not a readable checkpoint" in capsys.readouterr().err
 
 
 def td_error(agent, batch):

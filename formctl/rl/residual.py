@@ -113,8 +113,9 @@ def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
             f"{path}: refused, it needs pickle to load (only weights-only formctl checkpoints are accepted): "
             f"{str(exc).splitlines()[0]}"
         ) from None
-    except (RuntimeError, EOFError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: not a readable checkpoint ({str(exc).splitlines()[0]})") from None
+    except Exception as exc:  # noqa: BLE001 - torch raises many types (KeyError, RuntimeError, ...) on junk
+        first = (str(exc).splitlines() or [type(exc).__name__])[0]
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {first})") from None
     if not isinstance(data, dict) or data.get("format") not in (POLICY_FORMAT, CHECKPOINT_FORMAT):
         raise CheckpointError(f"{path}: not a formctl checkpoint (no 'format' tag {POLICY_FORMAT!r})")
     if int(data.get("version", -1)) != FORMAT_VERSION:
