@@ -307,7 +307,7 @@ class NmpcGuidance:
     gains: NmpcGains = field(default_factory=NmpcGains)
     warm_start: bool = True
     name: str = "nmpc"
-    _problems: dict = field(default_factory=dict, repr=False, compare=False)
+    _problems: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def problem(self, world: World) -> BodyNmpc:
         """The (cached) parametric NLP for ``world``'s obstacle and formation counts."""
