@@ -90,3 +90,17 @@ def test_reproduce_quick_produces_the_report(tmp_path, capsys):
             im.verify()
             assert im.format == "PNG"
     assert "wall time" in md and "numpy" in md and "10000" in md
+
+
+def test_single_threaded_restores_the_settings(monkeypatch):
+    import os
+
+    from formctl.analysis.report import single_threaded
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with single_threaded():
+        assert os.environ["OMP_NUM_THREADS"] == "1"
+    assert "OMP_NUM_THREADS" not in os.environ
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    with single_threaded():
+        assert os.environ["OMP_NUM_THREADS"] == "2"  # the user's choice wins

@@ -14,7 +14,8 @@ import json
 import platform
 import subprocess
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -28,7 +29,9 @@ from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import CheckpointError, ConfigError
 from formctl.io import atomic_write_text
 
-__all__ = ["ReproduceSettings", "QUICK", "FULL", "reproduce", "available", "find_training_logs", "versions"]
+__all__ = [
+    "ReproduceSettings", "QUICK", "FULL", "reproduce", "available", "find_training_logs", "versions", "single_threaded",
+]
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,31 @@ class ReproduceSettings:
 QUICK = ReproduceSettings(episodes=8, sweep_episodes=6, sweep_draws=2, sweep_bounds=(0.05, 0.2, 1.0),
                           linear_steps=40, linear_draws=64, gif_stride=6)
 FULL = ReproduceSettings()
+
+
+@contextmanager
+def single_threaded() -> Iterator[None]:
+    """Run policy inference single-threaded (small batches; a shared machine), restoring the setting after.
+
+    Sets ``OMP_NUM_THREADS=1`` unless the user set it (read when torch is first imported) and,
+    if torch is already imported and the user did not choose, ``torch.set_num_threads(1)``.
+    """
+    import os
+    import sys
+
+    user = "OMP_NUM_THREADS" in os.environ
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch = sys.modules.get("torch")
+    old = torch.get_num_threads() if torch is not None and not user else None
+    if old is not None:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if old is not None:
+            torch.set_num_threads(old)
+        if not user:
+            os.environ.pop("OMP_NUM_THREADS", None)
 
 
 def available(spec: PipelineSpec) -> str | None:
@@ -305,6 +333,20 @@ def reproduce(
     write_table(out, "ablation", rows, verdicts, {"controller": controller, "settings": settings.__dict__})
     timing["tables (episodes)"] = time.perf_counter() - t0
 
+    # The same ablation over the virtual-structure guidance with its own shipped policy.
+    t0 = time.perf_counter()
+    vspec = PipelineSpec(guidance="virtual", controller="residual-td3-virtual")
+    vconfigs = [(n, s) for n, s in ablation_configs(vspec) if n in ("full", "no-projection", "no-gate", "guidance-only")]
+    vwhy = available(vspec)
+    if vwhy:
+        vrows = [Row(n, "nominal", s.as_dict(), skipped=vwhy) for n, s in vconfigs]
+    else:
+        vrows = run_rows(vconfigs, "random", settings.episodes, settings.seeds, out / "episodes-virtual", batch=batch,
+                         overwrite=overwrite, log=log, conditions=("nominal",) if quick else ("nominal", "disturbed"))
+    vverdicts = [v for v in ablation_verdicts(vrows) if v.verdict != "skipped"]
+    write_table(out, "ablation_virtual", vrows, vverdicts, {"controller": "residual-td3-virtual", "guidance": "virtual"})
+    timing["virtual-guidance ablation"] = time.perf_counter() - t0
+
     t0 = time.perf_counter()
     pert = _sweep_section(out, settings, base)
     timing["bounded-perturbation checks"] = time.perf_counter() - t0
@@ -346,7 +388,7 @@ def reproduce(
     total = time.perf_counter() - t_start
 
     md = _report_markdown(rows, verdicts, pert, lin, figs, fig1_note, timing, total, settings, quick, controller,
-                          td3_missing, started, runs)
+                          td3_missing, started, runs, vrows, vverdicts)
     path = out / "report.md"
     atomic_write_text(path, md)
     log(f"wrote {path} ({total:.0f} s)")
@@ -373,7 +415,7 @@ def _load_rows(path: Path, rows: list[Row]) -> list[Row]:
 
 
 def _report_markdown(rows, verdicts, pert, lin, figs, fig1_note, timing, total, settings, quick, controller,
-                     td3_missing, started, runs) -> str:  # noqa: ANN001 - internal
+                     td3_missing, started, runs, vrows=(), vverdicts=()) -> str:  # noqa: ANN001 - internal
     v = versions()
     paper = _paper_tables(rows)
     L = []  # noqa: N806
@@ -403,6 +445,10 @@ def _report_markdown(rows, verdicts, pert, lin, figs, fig1_note, timing, total, 
     L.append("### Verdicts on the paper's claims (formctl's own numbers, nominal rows)\n\n"
              + verdicts_markdown(verdicts) + "\n")
     L.append(f"![ablation]({figs['ablation']})\n")
+    L.append("### Table VI over the virtual-structure guidance (`--guidance virtual`, shipped `residual-td3-virtual`)\n\n"
+             "Files: `ablation_virtual.csv`, `.json`, `.md`.\n\n" + table_markdown(list(vrows)) + "\n")
+    if vverdicts:
+        L.append(verdicts_markdown(vverdicts) + "\n")
 
     L.append("## Fig. 1: learning curves\n")
     if "learning" in figs:

@@ -44,9 +44,12 @@ def main(args: argparse.Namespace) -> int:
     seeds = args.seeds or [args.seed]
     out = Path(args.out)
     t0 = time.perf_counter()
-    rows = run_rows(configs, args.scenario, args.episodes, seeds, out, conditions=args.conditions,
-                    batch=args.batch, overwrite=args.overwrite, horizon=args.horizon,
-                    log=lambda m: print(m, file=sys.stderr))
+    from formctl.analysis.report import single_threaded
+
+    with single_threaded():  # small-batch policy inference is fastest on one thread
+        rows = run_rows(configs, args.scenario, args.episodes, seeds, out, conditions=args.conditions,
+                        batch=args.batch, overwrite=args.overwrite, horizon=args.horizon,
+                        log=lambda m: print(m, file=sys.stderr))
     verdicts = ablation_verdicts(rows)
     meta = {"scenario": args.scenario, "episodes_per_seed": args.episodes, "seeds": seeds,
             "base": spec.as_dict(), "wall_time_s": time.perf_counter() - t0}

@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run the reproduction; print where the report is."""
-    from formctl.analysis.report import FULL, QUICK, reproduce
+    from formctl.analysis.report import FULL, QUICK, reproduce, single_threaded
 
     settings = QUICK if args.quick else FULL
     if args.episodes is not None:
@@ -45,7 +45,8 @@ def main(args: argparse.Namespace) -> int:
             if not (Path(folder) / "log.jsonl").exists():
                 raise ConfigError(f"--logs: {folder} has no log.jsonl")
             logs[label] = Path(folder)
-    path = reproduce(Path(args.out), settings, quick=args.quick, logs=logs, batch=args.batch,
-                     overwrite=args.overwrite, log=lambda m: print(m, file=sys.stderr))
+    with single_threaded():  # small-batch policy inference is fastest on one thread
+        path = reproduce(Path(args.out), settings, quick=args.quick, logs=logs, batch=args.batch,
+                         overwrite=args.overwrite, log=lambda m: print(m, file=sys.stderr))
     print(f"report: {path}")
     return 0
