@@ -13,7 +13,7 @@ from typing import Any
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
 from formctl.pipeline import Pipeline, UnicyclePlant
-from formctl.registry import CONTROLLERS, FILTERS, GUIDANCE, PROJECTIONS, resolve
+from formctl.registry import CHECKPOINT_LOADER, CONTROLLERS, FILTERS, GUIDANCE, PROJECTIONS, load_target, resolve
 
 __all__ = ["PipelineSpec", "build_pipeline", "PROJECTION_MODES", "FILTER_MODES"]
 
@@ -99,8 +99,7 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
         if spec.controller in CONTROLLERS:
             corrector = resolve("controller", spec.controller)
         else:
-            CONTROLLERS.setdefault("checkpoint", "formctl.rl.residual:load_corrector")
-            corrector = resolve("controller", "checkpoint", path=spec.controller)
+            corrector = load_target(CHECKPOINT_LOADER, "--controller", path=spec.controller)
         gate = ResidualGate(spec.gate_scale, spec.lambda_min) if spec.gate == "min-rule" else ConstantGate(1.0)
     safety_filter = None
     if spec.filter != "none":

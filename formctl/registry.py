@@ -8,6 +8,7 @@ options and returns the stage object. Add an entry with `register`.
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Any
 
 from formctl.errors import ConfigError
@@ -36,6 +37,9 @@ CONTROLLERS: dict[str, str] = {
     "zero": "formctl.correctors:ZeroResidual",
 }
 
+#: Loads a corrector from a checkpoint path (``--controller PATH``).
+CHECKPOINT_LOADER = "formctl.rl.residual:load_corrector"
+
 _KINDS = {"guidance": GUIDANCE, "filter": FILTERS, "projection": PROJECTIONS, "controller": CONTROLLERS}
 
 
@@ -61,14 +65,28 @@ def resolve(kind: str, name: str, **options: Any) -> Any:
     table = _KINDS[kind]
     if name not in table:
         raise ConfigError(f"--{kind}: unknown {kind} {name!r}; choose from {', '.join(sorted(table))}")
-    module, _, attr = table[name].partition(":")
+    return load_target(table[name], f"--{kind} {name}", **options)
+
+
+def load_target(target: str, label: str, **options: Any) -> Any:
+    """Import ``"module:attribute"`` and call it with ``options``; ``label`` names it in errors.
+
+    Raises
+    ------
+    ConfigError
+        When the module is missing, the attribute does not exist, or an option is not accepted.
+    """
+    module, _, attr = target.partition(":")
     try:
         factory = getattr(importlib.import_module(module), attr)
     except ModuleNotFoundError as exc:
-        raise ConfigError(f"--{kind} {name}: needs {exc.name!r}, which is not installed or not built yet") from None
+        raise ConfigError(f"{label}: needs {exc.name!r}, which is not installed or not built yet") from None
     except AttributeError:
-        raise ConfigError(f"--{kind} {name}: {table[name]} does not exist") from None
-    try:
-        return factory(**options)
-    except TypeError as exc:  # an option the factory does not take: name it instead of a traceback
-        raise ConfigError(f"--{kind} {name}: {exc}") from None
+        raise ConfigError(f"{label}: {target} does not exist") from None
+    try:  # refuse an option the factory does not take, naming it, before calling
+        inspect.signature(factory).bind(**options)
+    except TypeError as exc:
+        raise ConfigError(f"{label}: {exc}") from None
+    except ValueError:  # no introspectable signature: let the call decide
+        pass
+    return factory(**options)
