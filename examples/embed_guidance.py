@@ -28,7 +28,9 @@ def main() -> None:
         safety = None
     poses = world.start.copy()
     state = law.reset(world, poses)
-    for k in range(world.horizon):
+    steps = 0
+    while steps < world.horizon:
+        steps += 1
         u, state = law.command(poses, world, state)
         if safety is not None:
             u = safety.filter(poses, u, world).controls
@@ -38,7 +40,7 @@ def main() -> None:
         if (dist <= world.goal_radius).all():
             break
     err = formation_error(poses, world.formations)
-    print(f"stopped after {k + 1} steps ({(k + 1) * world.dt:.1f} s); goal distances {np.round(dist[0], 3)} m; "
+    print(f"stopped after {steps} steps ({steps * world.dt:.1f} s); goal distances {np.round(dist[0], 3)} m; "
           f"formation error {np.round(err[0], 4)} m")
 
 
