@@ -15,6 +15,13 @@ from formctl.scenario import paper_scenario
 DEMO_DEFAULTS = {"guidance": "paper", "filter": "central", "projection": "safe-state"}
 
 
+def _title(spec: PipelineSpec, ep: dict) -> str:
+    stages = [f"{spec.guidance} guidance"] + ([spec.controller] if spec.controller else [])
+    stages += [f"{spec.filter} filter", f"{spec.projection} projection"] + (["noise"] if spec.noise else [])
+    outcome = f"goal in {ep['time_to_goal']:.1f} s" if ep["success"] else f"no goal in {ep['steps']} steps"
+    return f"paper scenario: {', '.join(stages)}\n{outcome}, {ep['collisions']} collisions"
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``demo``."""
     p = sub.add_parser("demo", help="run the paper scenario and draw it")
@@ -39,7 +46,7 @@ def main(args: argparse.Namespace) -> int:
     doc = evaluate([paper_scenario()], pipeline, [args.seed], out, meta=meta, overwrite=True, progress=False)
     ep = doc["episodes"][0]
     png = plot_trajectories(load_episode(out / ep["file"]), out / "trajectories.png",
-                            title=f"paper scenario: {spec.guidance}" + (f" + {spec.controller}" if spec.controller else ""))
+                            title=_title(spec, ep))
     print(format_table({"paper": doc["summary"]}))
     print(f"success={ep['success']} time_to_goal={ep['time_to_goal']} s; wrote {png} and {out / 'metrics.json'}")
     return 0
