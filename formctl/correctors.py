@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from formctl.errors import ConfigError
 from formctl.scenario import World
 
 __all__ = ["RandomResidual", "ZeroResidual"]
@@ -29,6 +30,8 @@ class RandomResidual:
     rng: np.random.Generator = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.bound <= 1.0:
+            raise ConfigError(f"bound: must be in [0, 1] (a fraction of the input bounds), got {self.bound}")
         self.rng = np.random.default_rng(self.seed)
 
     def residual(self, poses: np.ndarray, world: World, u_guide: np.ndarray) -> np.ndarray:

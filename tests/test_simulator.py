@@ -122,3 +122,12 @@ def test_builder_names_every_stage():
     d = p.describe()
     assert d["corrector"] == "random" and d["gate"] == "constant" and d["projection"] is None and d["disturbance"]
     assert p.alpha == 0.0
+
+
+def test_random_residual_bounded_and_validated(world):
+    from formctl.errors import ConfigError
+
+    r = RandomResidual(0.3, seed=2).residual(world.start, world, np.zeros((world.batch, world.n_robots, 2)))
+    assert np.all(np.abs(r) <= 0.3 * world.bounds) and np.abs(r).max() > 0.2 * world.bounds.min()
+    with pytest.raises(ConfigError, match="bound: must be in"):
+        RandomResidual(1.5)

@@ -17,6 +17,7 @@ __all__ = [
     "plot_trajectories",
     "formation_outline",
     "read_jsonl",
+    "jsonl_path",
     "plot_learning_curves",
     "animate_episode",
     "plot_ablation_bars",
@@ -91,14 +92,28 @@ def plot_trajectories(
 # --------------------------------------------------------------------------- learning curves, animation, bars
 
 
+def jsonl_path(path: str | Path) -> Path:
+    """``path``, or its gzip-compressed twin ``path.gz`` when only that exists (shipped logs are compressed)."""
+    path = Path(path)
+    gz = path.with_name(path.name + ".gz")
+    return gz if not path.exists() and gz.exists() else path
+
+
 def read_jsonl(path: str | Path) -> list[dict]:
     """Rows of the ``.jsonl`` file at ``path`` (blank lines skipped); a malformed line raises naming its number."""
     import json
 
     from formctl.errors import ConfigError
 
+    path = jsonl_path(path)
+    if path.suffix == ".gz":
+        import gzip
+
+        text = gzip.decompress(path.read_bytes()).decode()
+    else:
+        text = path.read_text()
     rows = []
-    for i, line in enumerate(Path(path).read_text().splitlines(), start=1):
+    for i, line in enumerate(text.splitlines(), start=1):
         if line.strip():
             try:
                 rows.append(json.loads(line))
@@ -142,7 +157,7 @@ def plot_learning_curves(runs: Mapping[str, str | Path], path: str | Path, *, wi
         win = max(window, len(log) // 100)
         ax_r.plot(steps, reward, color=col, alpha=0.1, lw=0.5)
         ax_r.plot(steps, _smooth(reward, win), color=col, lw=1.8, label=f"{label} ({win}-episode mean)")
-        ev_path = Path(folder) / "eval.jsonl"
+        ev_path = jsonl_path(Path(folder) / "eval.jsonl")
         if ev_path.exists() and ev_path.stat().st_size:
             ev = read_jsonl(ev_path)
             ax_s.plot([r["env_steps"] for r in ev], [100 * r["success_rate"] for r in ev], "o-", color=col,

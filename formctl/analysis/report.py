@@ -115,7 +115,7 @@ def find_training_logs(roots: tuple[Path, ...] | None = None) -> dict[str, Path]
     found: dict[str, Path] = {}
     for root in roots:
         if root.is_dir():
-            for log in sorted(root.rglob("log.jsonl")):
+            for log in sorted([*root.rglob("log.jsonl"), *root.rglob("log.jsonl.gz")]):
                 found.setdefault(log.parent.name, log.parent)
     return found
 

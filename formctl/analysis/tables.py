@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from formctl.io import atomic_write_text
 
@@ -65,6 +64,8 @@ class Stat:
 
 
 def _stat(values: Sequence[float], proportion: bool = False) -> Stat:
+    from scipy import stats  # here, not at module level: scipy.stats costs ~0.5 s of CLI start-up
+
     x = np.asarray([v for v in values if v is not None], float)
     n = len(x)
     if n == 0:
@@ -160,6 +161,8 @@ class Verdict:
 
 def compare(a: Row, b: Row, key: str) -> tuple[float, float, float]:
     """``(mean_a, mean_b, p)``: two-sided test of ``key`` between rows (Fisher for success, Welch otherwise)."""
+    from scipy import stats
+
     va, vb = a.values(key), b.values(key)
     if not len(va) or not len(vb):
         return float("nan"), float("nan"), float("nan")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from formctl.analysis.plots import plot_trajectories
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.commands.common import evaluate, format_table
 from formctl.io import load_episode
@@ -38,6 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run one episode of the paper preset, save it, draw it, print its metrics."""
+    from formctl.analysis.plots import plot_trajectories  # matplotlib only when drawing
+
     spec = PipelineSpec(guidance=args.guidance, controller=args.controller, filter=args.filter, solver=args.solver,
                         projection=args.projection, noise=args.noise)
     pipeline = build_pipeline(spec)
