@@ -72,6 +72,9 @@ def test_configs_need_a_controller_and_name_the_paper_rows():
     specs = dict(ablation_configs(PipelineSpec(controller="random")))
     assert specs["no-gate"].gate == "none" and specs["no-projection"].projection == "off"
     assert specs["guidance-only"].controller is None
+    # a filter is paired with the safe projection, since the paper's state projection voids its certificate
+    assert specs["filter-central"].projection == "safe-state" and specs["filter-decentral"].projection == "safe-state"
+    assert dict(ablation_configs(PipelineSpec(controller="random", projection="off")))["filter-central"].projection == "off"
 
 
 def _row(name, success, ferr, controller="random", coll=None):

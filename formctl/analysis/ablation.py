@@ -32,6 +32,9 @@ def ablation_configs(base: PipelineSpec, *, versus: str | None = None) -> list[t
     ``full`` is ``base``; ``no-projection``, ``no-gate`` (lambda = 1), ``guidance-only`` switch one
     stage off (Table VI); ``filter-central`` / ``filter-decentral`` put the CBF-QP filter on and
     ``filter-none`` off; ``full-<versus>`` is ``base`` with the other controller (TD3 vs DDPG).
+    A filter row pairs the filter with the safe projection (``safe-state``) when ``base`` uses the
+    paper's state projection, since that projection moves robots after the filter certified them
+    and would void the certificate; ``filter-none`` keeps ``base``'s projection.
     """
     if base.controller is None:
         raise ConfigError("--controller: the ablation needs a residual corrector (e.g. residual-td3 or random)")
@@ -43,7 +46,8 @@ def ablation_configs(base: PipelineSpec, *, versus: str | None = None) -> list[t
     ]
     for mode in ("none", "central", "decentral"):
         if mode != base.filter:
-            out.append((f"filter-{mode}", replace(base, filter=mode)))
+            projection = "safe-state" if mode != "none" and base.projection == "state" else base.projection
+            out.append((f"filter-{mode}", replace(base, filter=mode, projection=projection)))
     if versus is not None and versus != base.controller:
         out.append((f"full-{versus}", replace(base, controller=versus)))
     return out
