@@ -49,5 +49,6 @@ def main(args: argparse.Namespace) -> int:
     png = plot_trajectories(load_episode(out / ep["file"]), out / "trajectories.png",
                             title=_title(spec, ep))
     print(format_table({"paper": doc["summary"]}))
-    print(f"success={ep['success']} time_to_goal={ep['time_to_goal']} s; wrote {png} and {out / 'metrics.json'}")
+    ttg = f"{ep['time_to_goal']:.1f} s" if ep["success"] else "none"
+    print(f"success={ep['success']} time_to_goal={ttg}; wrote {png} and {out / 'metrics.json'}")
     return 0
