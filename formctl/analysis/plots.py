@@ -27,6 +27,20 @@ __all__ = [
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
+def _scene(episode: Mapping[str, np.ndarray], size: float, dpi: int) -> tuple[plt.Figure, plt.Axes]:
+    """A square figure of the workspace with the obstacles and their dashed safety margins."""
+    xmin, xmax, ymin, ymax = episode["workspace"]
+    fig, ax = plt.subplots(figsize=(size, size), dpi=dpi)
+    ax.set_xlim(xmin, xmax)
+    ax.set_ylim(ymin, ymax)
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    for x, y, r in episode["obstacles"]:
+        ax.add_patch(Circle((x, y), r, color="0.35"))
+        ax.add_patch(Circle((x, y), r + float(episode["d_safe"]), fill=False, ls="--", color="0.5"))
+    return fig, ax
+
+
 def formation_outline(points: np.ndarray) -> np.ndarray:
     """Outline of one formation's ``(n, 2)`` positions: the convex hull (or the points for n < 3)."""
     if len(points) < 3:
@@ -52,15 +66,7 @@ def plot_trajectories(
     """
     poses, group = episode["poses"], episode["group"]
     dt = float(episode["dt"])
-    xmin, xmax, ymin, ymax = episode["workspace"]
-    fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
-    ax.set_xlim(xmin, xmax)
-    ax.set_ylim(ymin, ymax)
-    ax.set_aspect("equal")
-    ax.grid(alpha=0.3)
-    for x, y, r in episode["obstacles"]:
-        ax.add_patch(Circle((x, y), r, color="0.35"))
-        ax.add_patch(Circle((x, y), r + float(episode["d_safe"]), fill=False, ls="--", color="0.5"))
+    fig, ax = _scene(episode, size=7, dpi=110)
     stride = max(1, int(round(every_s / dt)))
     frames = list(range(0, len(poses), stride))
     if frames[-1] != len(poses) - 1:
@@ -197,15 +203,7 @@ def animate_episode(episode: Mapping[str, np.ndarray], path: str | Path, *, fps:
 
     poses, group = episode["poses"], episode["group"]
     dt = float(episode["dt"])
-    xmin, xmax, ymin, ymax = episode["workspace"]
-    fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
-    ax.set_xlim(xmin, xmax)
-    ax.set_ylim(ymin, ymax)
-    ax.set_aspect("equal")
-    ax.grid(alpha=0.3)
-    for x, y, r in episode["obstacles"]:
-        ax.add_patch(Circle((x, y), r, color="0.35"))
-        ax.add_patch(Circle((x, y), r + float(episode["d_safe"]), fill=False, ls="--", color="0.5"))
+    fig, ax = _scene(episode, size=5, dpi=80)
     m_count = int(group.max()) + 1
     members = [np.flatnonzero(group == m) for m in range(m_count)]
     outlines, dots, tails = [], [], []

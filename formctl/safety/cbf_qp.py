@@ -127,6 +127,20 @@ def _violated(rows_h: np.ndarray) -> np.ndarray:
     return rows_h < 0.0
 
 
+
+def _certified_controls(
+    poses: np.ndarray, controls: np.ndarray, v_prop: np.ndarray, v_safe: np.ndarray, world: World,
+    params: BarrierParams, steer: bool,
+) -> np.ndarray:
+    """Controls ``(B, N, 2)`` from certified speeds ``v_safe``; omega is only clipped (the rows do
+    not involve it), then turned along blocking barriers when ``steer``."""
+    u = np.empty(controls.shape)
+    u[..., V] = v_safe
+    u[..., OMEGA] = np.clip(controls[..., OMEGA], -world.omega_max, world.omega_max)
+    if steer:
+        u[..., OMEGA] = steer_blocked(poses, v_prop, v_safe, u[..., OMEGA], world, params)
+    return u
+
 @dataclass
 class CentralCbfFilter:
     """One QP over all robots of an environment (a `SafetyFilter`).
@@ -189,11 +203,7 @@ class CentralCbfFilter:
             slack[e] = np.maximum(-margin[e], 0.0).sum()
         self._warm = out  # a fresh array every call
         active = ((np.abs(margin) <= TOL) & needed).sum(-1)
-        u = np.empty(controls.shape)
-        u[..., V] = out
-        u[..., OMEGA] = np.clip(controls[..., OMEGA], -world.omega_max, world.omega_max)
-        if self.steer:
-            u[..., OMEGA] = steer_blocked(poses, v, out, u[..., OMEGA], world, self.params)
+        u = _certified_controls(poses, controls, v, out, world, self.params, self.steer)
         return FilterResult(
             controls=u,
             solved=solved,
@@ -294,11 +304,7 @@ class DecentralCbfFilter:
             short = (b - A * out[..., None]).clip(min=0.0).sum(-1)
             active = ((np.abs(A * out[..., None] - b) <= TOL) & (A != 0)).sum(-1)
         solved = ~bad.any(-1)
-        u = np.empty(controls.shape)
-        u[..., V] = out
-        u[..., OMEGA] = np.clip(controls[..., OMEGA], -world.omega_max, world.omega_max)
-        if self.steer:
-            u[..., OMEGA] = steer_blocked(poses, v, out, u[..., OMEGA], world, self.params)
+        u = _certified_controls(poses, controls, v, out, world, self.params, self.steer)
         return FilterResult(
             controls=u,
             solved=solved,
