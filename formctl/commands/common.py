@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from formctl.builder import FILTER_MODES, PROJECTION_MODES, PipelineSpec, build_pipeline
+from formctl.builder import FILTER_MODES, PROJECTION_MODES, PipelineSpec
 from formctl.errors import ConfigError
 from formctl.io import read_metrics, save_episode, write_metrics
 from formctl.pipeline import Pipeline
-from formctl.scenario import ScenarioConfig, World, build_world, load_scenario, random_scenario
+from formctl.scenario import ScenarioConfig, build_world, load_scenario, random_scenario
 from formctl.simulator import simulate
 
 __all__ = [
@@ -170,13 +170,3 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
         lines.append(cells)
     widths = [max(len(r[c]) for r in lines) for c in range(len(header))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)) for r in lines)
-
-
-def build(spec: PipelineSpec) -> Pipeline:
-    """`build_pipeline` (re-exported for subcommands)."""
-    return build_pipeline(spec)
-
-
-def world_of(configs: Sequence[ScenarioConfig]) -> World:
-    """`build_world` (re-exported for subcommands)."""
-    return build_world(configs)
