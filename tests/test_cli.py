@@ -115,3 +115,14 @@ def test_embedding_example_runs():
     proc = subprocess.run([sys.executable, str(example)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "stopped after" in proc.stdout and "no safety filter" not in proc.stdout
+
+
+def test_readme_python_example_runs():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    success, _, collisions = proc.stdout.split()
+    assert float(success) == 1.0 and int(collisions) == 0
