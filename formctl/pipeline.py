@@ -17,7 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from formctl.dynamics import GaussianDisturbance, unicycle_step
+from formctl.dynamics import GaussianDisturbance, unicycle_step, wrap_angle
 from formctl.scenario import World
 
 __all__ = [
@@ -144,7 +144,7 @@ class UnicyclePlant:
         nxt = unicycle_step(poses, controls, world.dt)
         if self.disturbance is not None:
             nxt += self.disturbance.sample(rng, poses.shape)
-            nxt[..., 2] = np.pi - np.mod(np.pi - nxt[..., 2], 2.0 * np.pi)
+            nxt[..., 2] = wrap_angle(nxt[..., 2])
         return nxt
 
 

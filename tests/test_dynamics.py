@@ -22,6 +22,10 @@ def test_wrap_angle_boundaries():
     assert wrap_angle(np.array(np.pi)) == np.pi
     assert wrap_angle(np.array(-np.pi)) == np.pi
     assert wrap_angle(np.array(3 * np.pi)) == pytest.approx(np.pi)
+    edge = np.array([-3 * np.pi, 5 * np.pi, np.nextafter(np.pi, 4), np.nextafter(-np.pi, -4), 1e6, -1e6, 0.0])
+    w = wrap_angle(edge)
+    assert np.all(w > -np.pi) and np.all(w <= np.pi)
+    np.testing.assert_allclose(np.exp(1j * w), np.exp(1j * edge), atol=1e-9)
 
 
 def test_unicycle_straight_line_and_turn():
