@@ -100,23 +100,3 @@ def test_verdicts_follow_the_numbers():
     v = {x.claim.split(" (")[0]: x for x in ablation_verdicts(rows)}
     assert v["TD3 outperforms DDPG"].verdict == "supported"
     assert v["TD3 outperforms DDPG"].p_value < 1e-4
-
-
-@pytest.mark.parametrize("name", ["perturbation", "linear", "tables", "ablation", "plots", "report"])
-def test_every_public_parameter_is_documented(name):
-    import importlib
-    import inspect
-
-    module = importlib.import_module(f"formctl.analysis.{name}")
-    for item in module.__all__:
-        obj = getattr(module, item)
-        if item == "plot_trajectories":  # core-owned
-            continue
-        fns = [obj] if inspect.isfunction(obj) else [
-            v for k, v in vars(obj).items() if inspect.isfunction(v) and not k.startswith("_")
-        ] if inspect.isclass(obj) else []
-        for f in fns:
-            doc = inspect.getdoc(f) or ""
-            assert doc, f"{name}.{f.__qualname__} has no docstring"
-            for param in inspect.signature(f).parameters:
-                assert param == "self" or param in doc, f"{name}.{f.__qualname__}: {param!r} not documented"

@@ -91,22 +91,3 @@ def test_bad_gate_parameters_are_refused():
         ResidualGate(scale=0.0)
     with pytest.raises(ConfigError, match="lambda_min"):
         ResidualGate(lambda_min=1.5)
-
-
-@pytest.mark.parametrize(
-    "name",
-    ["formctl.safety.barriers", "formctl.safety.cbf_qp", "formctl.safety.projection", "formctl.safety.solvers",
-     "formctl.safety.gate"],
-)
-def test_safety_functions_document_every_parameter(name):
-    import importlib
-    import inspect
-
-    module = importlib.import_module(name)
-    for item in module.__all__:
-        obj = getattr(module, item)
-        if not inspect.isfunction(obj):
-            continue
-        doc = inspect.getdoc(obj) or ""
-        for param in inspect.signature(obj).parameters:
-            assert param in doc, f"{name}.{item}: parameter {param!r} not documented"

@@ -87,12 +87,7 @@ def plot_trajectories(
     ax.set_ylabel("y [m]")
     k_last = len(poses) - 1
     ax.set_title(title or f"{k_last} steps ({k_last * dt:.1f} s); outlines every {stride * dt:.0f} s")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 # --------------------------------------------------------------------------- learning curves, animation, bars
