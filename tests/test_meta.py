@@ -18,6 +18,25 @@ STRICT = ("formctl.dynamics", "formctl.kabsch", "formctl.formations", "formctl.m
 STRICT_METHODS = tuple(f"formctl.analysis.{m}" for m in ("perturbation", "linear", "tables", "ablation", "plots", "report"))
 
 
+@pytest.mark.parametrize("name", MODULES)
+def test_all_exports_exist_and_are_documented(name):
+    module = importlib.import_module(name)
+    exported = getattr(module, "__all__", None)
+    if exported is None:
+        assert name.startswith("formctl.commands") or name == "formctl.cli" or not [
+            n for n, o in vars(module).items()
+            if not n.startswith("_") and (inspect.isfunction(o) or inspect.isclass(o)) and o.__module__ == name
+        ], f"{name} defines public names but no __all__"
+        return
+    for item in exported:
+        if importlib.util.find_spec(f"{name}.{item}") if hasattr(module, "__path__") else False:
+            continue  # a submodule listed in a package's __all__
+        assert hasattr(module, item), f"{name}.__all__ lists missing {item}"
+        obj = getattr(module, item)
+        if inspect.isfunction(obj) or inspect.isclass(obj):
+            assert inspect.getdoc(obj), f"{name}.{item} has no docstring"
+
+
 def _public_functions(obj, methods):
     if inspect.isfunction(obj):
         return [obj]
