@@ -13,9 +13,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from formctl._kernels import kabsch_contiguous
+from formctl.errors import ConfigError
 from formctl.formations import FormationSet
 
-__all__ = ["KabschFit", "centroids", "kabsch_align", "kabsch_align_numpy", "formation_error", "kabsch_project", "KabschProjection"]
+__all__ = [
+    "KabschFit",
+    "centroids",
+    "kabsch_align",
+    "kabsch_align_numpy",
+    "formation_error",
+    "kabsch_project",
+    "validate_alpha",
+    "KabschProjection",
+]
 
 
 def centroids(positions: np.ndarray, formations: FormationSet) -> np.ndarray:
@@ -132,6 +142,13 @@ def kabsch_project(poses: np.ndarray, formations: FormationSet, alpha: float) ->
     return out
 
 
+def validate_alpha(alpha: float) -> float:
+    """Return ``alpha`` as a float, refusing one outside [0, 1] with a `ConfigError` naming ``alpha``."""
+    if not 0.0 <= float(alpha) <= 1.0:
+        raise ConfigError(f"alpha: must be in [0, 1], got {alpha}")
+    return float(alpha)
+
+
 @dataclass(frozen=True)
 class KabschProjection:
     """The paper's state projection stage (applied after the dynamics step).
@@ -144,6 +161,9 @@ class KabschProjection:
 
     alpha: float = 0.8
     name: str = "state"
+
+    def __post_init__(self) -> None:
+        validate_alpha(self.alpha)
 
     def project(self, poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 - World, avoid import cycle
         """Project ``(B, N, 3)`` poses of ``world``'s formations."""

@@ -87,3 +87,13 @@ def test_compiled_and_numpy_paths_agree(seed):
     shuffled = FormationSet(offsets=fs.offsets[perm], group=fs.group[perm], names=fs.names)
     assert shuffled.starts is None
     np.testing.assert_allclose(kabsch_align(pos[:, perm], shuffled).slots, a.slots[:, perm], atol=1e-12)
+
+
+def test_projection_refuses_alpha_outside_unit_interval():
+    import pytest
+
+    from formctl.errors import ConfigError
+    from formctl.kabsch import KabschProjection
+
+    with pytest.raises(ConfigError, match="alpha: must be in"):
+        KabschProjection(1.2)

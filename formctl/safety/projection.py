@@ -26,17 +26,11 @@ import numpy as np
 
 from formctl.dynamics import OMEGA, THETA, V
 from formctl.errors import ConfigError
-from formctl.kabsch import kabsch_align
+from formctl.kabsch import kabsch_align, validate_alpha
 from formctl.safety.barriers import BarrierParams, group_barrier, obstacle_barrier, pair_barrier, workspace_barrier
 from formctl.scenario import World
 
 __all__ = ["SafeKabschProjection", "KabschControlTerm", "make_control_projection", "safe_step_fraction"]
-
-
-def _check_alpha(alpha: float) -> float:
-    if not 0.0 <= float(alpha) <= 1.0:
-        raise ConfigError(f"alpha: must be in [0, 1], got {alpha}")
-    return float(alpha)
 
 
 def _limit(h: np.ndarray, slope: np.ndarray, share: float) -> np.ndarray:
@@ -79,7 +73,7 @@ class SafeKabschProjection:
     name: str = "safe-state"
 
     def __post_init__(self) -> None:
-        _check_alpha(self.alpha)
+        validate_alpha(self.alpha)
 
     def fractions(self, poses: np.ndarray, world: World) -> np.ndarray:
         """The step fraction ``beta (B, N)`` each robot is allowed."""
@@ -132,7 +126,7 @@ class KabschControlTerm:
     name: str = "control"
 
     def __post_init__(self) -> None:
-        _check_alpha(self.alpha)
+        validate_alpha(self.alpha)
         if not (np.isfinite(self.lookahead) and self.lookahead > 0.0):
             raise ConfigError(f"lookahead: must be a finite number > 0 (metres), got {self.lookahead}")
 
