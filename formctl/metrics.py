@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from formctl._kernels import count_pairs_below
+from formctl._kernels import count_pairs_below, obstacle_counts
 from formctl.formations import FormationSet
 from formctl.kabsch import centroids, formation_error
 
@@ -26,6 +26,9 @@ __all__ = [
     "goal_distances",
     "at_goal",
     "step_reward",
+    "StepMetrics",
+    "static_counts",
+    "step_metrics",
     "episode_metrics",
     "summarize",
 ]
@@ -154,6 +157,73 @@ def step_reward(
         + weights.obstacle * ov
         + weights.control * effort
     )
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """Every per-step figure of B environments after one transition (or at a start, without reward).
+
+    Attributes
+    ----------
+    pair_collisions, contacts, margin, group : ndarray of int, shape (B,)
+        Robot pairs closer than d_min; robot-obstacle pairs closer than ``r_l + robot_radius``
+        (contact) and than ``r_l + d_safe`` (margin); formation pairs closer than d_group.
+    rms : ndarray, shape (B, M) or None
+        Formation error of every formation, m (None for `static_counts`).
+    goal_dist : ndarray, shape (B, M) or None
+        Centroid-to-goal distances, m.
+    reward : ndarray, shape (B,) or None
+        Eq. (8) reward of the transition.
+    at_goal : ndarray of bool, shape (B,) or None
+        Every centroid within the goal radius.
+    """
+
+    pair_collisions: np.ndarray
+    contacts: np.ndarray
+    margin: np.ndarray
+    group: np.ndarray
+    rms: np.ndarray | None = None
+    goal_dist: np.ndarray | None = None
+    reward: np.ndarray | None = None
+    at_goal: np.ndarray | None = None
+
+    @property
+    def collisions(self) -> np.ndarray:
+        """Physical contacts of the DESIGN definition: robot pairs plus robot-obstacle contacts, ``(B,)``."""
+        return self.pair_collisions + self.contacts
+
+    @property
+    def violations(self) -> np.ndarray:
+        """Safety violations: obstacle-margin pairs plus formation-separation pairs, ``(B,)``."""
+        return self.margin + self.group
+
+
+def static_counts(poses: np.ndarray, world: Any) -> StepMetrics:
+    """Collision and violation counts of poses ``(B, N, 3)`` in ``world`` (no reward, no errors).
+
+    The one place collisions and safety violations are counted; `step_metrics` adds the rest.
+    """
+    pc = robot_pair_collisions(poses, world.d_min)
+    contacts, margin = obstacle_counts(poses[..., 0], poses[..., 1], world.obstacles, world.robot_radius, world.d_safe)
+    group = group_separation_violations(poses, world.formations, world.d_group)
+    return StepMetrics(pc, contacts, margin, group)
+
+
+def step_metrics(poses: np.ndarray, controls: np.ndarray, world: Any, weights: RewardWeights) -> StepMetrics:
+    """Every figure of the transition that ended in ``poses`` ``(B, N, 3)`` under ``controls`` ``(B, N, 2)``.
+
+    The simulator and the training environments both accumulate episodes from this function.
+    """
+    counts = static_counts(poses, world)
+    fs = world.formations
+    rms = formation_error(poses, fs)
+    gd = goal_distances(poses, fs, world.goals)
+    r = step_reward(
+        poses, controls, fs, world.goals, world.obstacles, world.d_min, world.d_safe, weights,
+        rms_error=rms, goal_dist=gd, robot_collisions=counts.pair_collisions, margin_violations=counts.margin,
+    )
+    return StepMetrics(counts.pair_collisions, counts.contacts, counts.margin, counts.group, rms, gd, r,
+                       (gd <= world.goal_radius).all(-1))
 
 
 def episode_metrics(

@@ -12,12 +12,13 @@ other. All arrays are batched: poses ``(B, N, 3)``, controls ``(B, N, 2)``.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from formctl.dynamics import GaussianDisturbance, unicycle_step, wrap_angle
+from formctl.dynamics import GaussianDisturbance, check_finite, clip_controls, unicycle_step, wrap_angle
 from formctl.scenario import World
 
 __all__ = [
@@ -30,6 +31,8 @@ __all__ = [
     "Plant",
     "UnicyclePlant",
     "Projection",
+    "StageRecord",
+    "StepResult",
     "Pipeline",
 ]
 
@@ -160,6 +163,64 @@ class Projection(Protocol):
 
 
 @dataclass
+class StageRecord:
+    """What every stage of one control step did, for a batch of B environments.
+
+    Attributes
+    ----------
+    u_guide : ndarray, shape (B, N, 2)
+        The guidance law's command (m/s, rad/s).
+    u_res : ndarray, shape (B, N, 2), or None
+        The residual before the gate (physical units); ``None`` without a corrector.
+    lam : ndarray, shape (B, N), or None
+        The gate ``lambda`` applied to the residual; ``None`` without a corrector.
+    u_proposed : ndarray, shape (B, N, 2)
+        ``u_guide + lam * u_res`` after the control terms: what the safety filter is given.
+    u_filtered : ndarray, shape (B, N, 2), or None
+        The safety filter's output, before the clip; ``None`` without a filter.
+    controls : ndarray, shape (B, N, 2)
+        The controls as applied: filtered and clipped to ``(v_max, omega_max)``.
+    filter : FilterResult or None
+        The filter's full result (solved, fallback, slack, active rows, solve time).
+    timings : dict of str to float
+        Wall time of each stage that ran (``guidance``, ``corrector``, ``gate``, ``terms``,
+        ``filter``, ``plant``, ``projection``), seconds.
+    """
+
+    u_guide: np.ndarray
+    u_res: np.ndarray | None
+    lam: np.ndarray | None
+    u_proposed: np.ndarray
+    u_filtered: np.ndarray | None
+    controls: np.ndarray
+    filter: FilterResult | None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def fallback(self) -> np.ndarray:
+        """Environments where the filter used a fallback, ``(B,)`` bool (all ``False`` without a filter)."""
+        if self.filter is None:
+            return np.zeros(self.controls.shape[0], dtype=bool)
+        return self.filter.fallback
+
+    @property
+    def active(self) -> np.ndarray:
+        """Active barrier rows per environment, ``(B,)`` int (0 without a filter)."""
+        if self.filter is None:
+            return np.zeros(self.controls.shape[0], dtype=np.int64)
+        return self.filter.active
+
+
+@dataclass
+class StepResult:
+    """The outcome of `Pipeline.step`: next poses ``(B, N, 3)``, the guidance state and the stage record."""
+
+    poses: np.ndarray
+    guidance_state: Any
+    record: StageRecord
+
+
+@dataclass
 class Pipeline:
     """One object per stage; ``None`` switches a stage off.
 
@@ -207,3 +268,143 @@ class Pipeline:
             "projection": nm(self.projection),
             "alpha": self.alpha,
         }
+
+    def reset(self, world: World, poses: np.ndarray) -> Any:
+        """Start an episode: clear the filter's warm start and return the guidance state.
+
+        Parameters
+        ----------
+        world : World
+        poses : ndarray, shape (B, N, 3)
+            Start poses (m, rad).
+        """
+        reset_filter = getattr(self.safety_filter, "reset", None)
+        if reset_filter is not None:
+            reset_filter()
+        return self.guidance.reset(world, poses)
+
+    def control(
+        self, poses: np.ndarray, world: World, state: Any, *, residual: np.ndarray | None = None
+    ) -> tuple[np.ndarray, Any, StageRecord]:
+        """The controller half of a step: guidance, gated residual, control terms, filter, clip.
+
+        Parameters
+        ----------
+        poses : ndarray, shape (B, N, 3)
+            Current poses (m, rad).
+        world : World
+        state : any
+            The guidance state (from `reset` or the previous call).
+        residual : ndarray, shape (B, N, 2), optional
+            A residual in physical units that takes the corrector's place (the training
+            environments' scaled actions, the linearisation's input). It is gated like the
+            corrector's; without a gate ``lambda = 1``.
+
+        Returns
+        -------
+        (controls, state, record) : ndarray (B, N, 2), any, StageRecord
+            Controls within the bounds, the next guidance state, what each stage did.
+        """
+        clock = time.perf_counter
+        timings: dict[str, float] = {}
+        t = clock()
+        u_g, state = self.guidance.command(poses, world, state)
+        t1 = clock()
+        timings["guidance"] = t1 - t
+        u, u_res, lam = u_g, None, None
+        if residual is not None or self.corrector is not None:
+            if residual is None:
+                u_res = self.corrector.residual(poses, world, u_g)
+                t2 = clock()
+                timings["corrector"] = t2 - t1
+                t1 = t2
+            else:
+                u_res = residual
+            lam = self.gate.gate(poses, world) if self.gate is not None else np.ones(poses.shape[:2])
+            u = u_g + lam[..., None] * u_res
+            t2 = clock()
+            timings["gate"] = t2 - t1
+            t1 = t2
+        for term in self.control_terms:
+            u = term.apply(poses, u, world)
+        if self.control_terms:
+            t2 = clock()
+            timings["terms"] = t2 - t1
+            t1 = t2
+        proposed = u
+        fr = None
+        if self.safety_filter is not None:
+            fr = self.safety_filter.filter(poses, u, world)
+            u = fr.controls
+            timings["filter"] = clock() - t1
+        check_finite(u, "control")
+        applied = clip_controls(u, world.v_max, world.omega_max)
+        record = StageRecord(u_g, u_res, lam, proposed, None if fr is None else u, applied, fr, timings)
+        return applied, state, record
+
+    def advance(
+        self, poses: np.ndarray, controls: np.ndarray, world: World, rng: Any, *, plant: Plant | None = None,
+        timings: dict[str, float] | None = None,
+    ) -> np.ndarray:
+        """The world half of a step: plant (with its disturbance) then the state projection.
+
+        Parameters
+        ----------
+        poses : ndarray, shape (B, N, 3)
+        controls : ndarray, shape (B, N, 2)
+            Applied controls (already within the bounds).
+        world : World
+        rng : Generator or sequence of Generators
+            The disturbance source (one for the batch or one per environment).
+        plant : Plant, optional
+            Replaces the pipeline's plant for this call (e.g. a noise-free one).
+        timings : dict, optional
+            Receives ``plant`` and ``projection`` wall times, seconds.
+
+        Returns
+        -------
+        ndarray, shape (B, N, 3)
+            Next poses.
+        """
+        t = time.perf_counter()
+        nxt = (self.plant if plant is None else plant).step(poses, controls, world, rng)
+        t1 = time.perf_counter()
+        if self.projection is not None:
+            nxt = self.projection.project(nxt, world)
+        if timings is not None:
+            timings["plant"] = t1 - t
+            if self.projection is not None:
+                timings["projection"] = time.perf_counter() - t1
+        check_finite(nxt, "pose")
+        return nxt
+
+    def step(
+        self, poses: np.ndarray, world: World, state: Any, rng: Any = None, *,
+        residual: np.ndarray | None = None, plant: Plant | None = None,
+    ) -> StepResult:
+        """One closed-loop control step for a batch: `control` then `advance`.
+
+        This is the only place formctl composes the stages; `formctl.simulator.simulate`, the
+        training environments and `formctl.analysis.linear.pipeline_step_jacobians` all call it.
+
+        Parameters
+        ----------
+        poses : ndarray, shape (B, N, 3)
+            Current poses (m, rad).
+        world : World
+        state : any
+            Guidance state.
+        rng : Generator or sequence of Generators, optional
+            Disturbance source (needed only when the plant draws a disturbance).
+        residual : ndarray, shape (B, N, 2), optional
+            See `control`.
+        plant : Plant, optional
+            See `advance`.
+
+        Returns
+        -------
+        StepResult
+        """
+        u, state, record = self.control(poses, world, state, residual=residual)
+        nxt = self.advance(poses, u, world, rng, plant=plant, timings=record.timings)
+        return StepResult(nxt, state, record)

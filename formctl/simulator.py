@@ -15,16 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from formctl._kernels import obstacle_counts
-from formctl.dynamics import check_finite, clip_controls
-from formctl.kabsch import formation_error
-from formctl.metrics import (
-    RewardWeights,
-    goal_distances,
-    group_separation_violations,
-    robot_pair_collisions,
-    step_reward,
-)
+from formctl.dynamics import check_finite
+from formctl.errors import StateError
+from formctl.metrics import RewardWeights, static_counts, step_metrics
 from formctl.pipeline import Pipeline
 from formctl.scenario import World
 
@@ -106,14 +99,6 @@ class Rollout:
         }
 
 
-def _count_static(poses: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Collision and violation counts of ``(B, N, 3)`` poses: (pair collisions, contacts, margin, group)."""
-    pc = robot_pair_collisions(poses, world.d_min)
-    contacts, margin = obstacle_counts(poses[..., 0], poses[..., 1], world.obstacles, world.robot_radius, world.d_safe)
-    group = group_separation_violations(poses, world.formations, world.d_group)
-    return pc, contacts, margin, group
-
-
 def simulate(
     world: World,
     pipeline: Pipeline,
@@ -160,7 +145,6 @@ def simulate(
     poses = np.array(world.start if start is None else start, dtype=float)
     check_finite(poses, "start pose")
     b, n = poses.shape[:2]
-    fs = world.formations
 
     active = np.ones(b, dtype=bool)
     steps = np.full(b, horizon, dtype=np.int64)
@@ -168,9 +152,9 @@ def simulate(
     err_sum = np.zeros(b)
     reward = np.zeros(b)
     effort = np.zeros(b)
-    pc, contacts, margin, group = _count_static(poses, world)
-    collisions = (pc + contacts).astype(np.int64)
-    violations = (margin + group).astype(np.int64)
+    sm0 = static_counts(poses, world)
+    collisions = sm0.collisions.astype(np.int64)
+    violations = sm0.violations.astype(np.int64)
     fallbacks = np.zeros(b, dtype=np.int64)
     unsolved = np.zeros(b, dtype=np.int64)
     slack = np.zeros(b)
@@ -186,59 +170,42 @@ def simulate(
             stages[key] = np.zeros((b, horizon, n, 2))
         stages["lam"] = np.zeros((b, horizon, n))
 
-    gstate = pipeline.guidance.reset(world, poses)
+    gstate = pipeline.reset(world, poses)
     last = 0
     for k in range(horizon):
-        u_g, gstate = pipeline.guidance.command(poses, world, gstate)
-        u = u_g
-        if pipeline.corrector is not None:
-            u_res = pipeline.corrector.residual(poses, world, u_g)
-            lam = pipeline.gate.gate(poses, world) if pipeline.gate is not None else np.ones((b, n))
-            u = u_g + lam[..., None] * u_res
-            if record_stages:
-                stages["u_res"][:, k] = u_res
-                stages["lam"][:, k] = lam
-        elif record_stages:
-            stages["lam"][:, k] = 0.0
-        for term in pipeline.control_terms:
-            u = term.apply(poses, u, world)
+        try:
+            res = pipeline.step(poses, world, gstate, rng)
+        except StateError as exc:
+            raise StateError(f"step {k}: {exc}") from None
+        nxt, gstate, rec = res.poses, res.guidance_state, res.record
+        u = rec.controls
         if record_stages:
-            stages["u_guide"][:, k] = u_g
-            stages["u_proposed"][:, k] = u
-        if pipeline.safety_filter is not None:
-            fr = pipeline.safety_filter.filter(poses, u, world)
-            u = fr.controls
+            stages["u_guide"][:, k] = rec.u_guide
+            stages["u_proposed"][:, k] = rec.u_proposed
+            if rec.u_res is not None:
+                stages["u_res"][:, k] = rec.u_res
+                stages["lam"][:, k] = rec.lam
+        if rec.filter is not None:
+            fr = rec.filter
             fallbacks += fr.fallback & active
             unsolved += ~fr.solved & active
             slack += np.where(active, fr.slack, 0.0)
             filter_time.append(fr.solve_time)
-        check_finite(u, f"control at step {k}")
-        u = clip_controls(u, world.v_max, world.omega_max)
-        nxt = pipeline.plant.step(poses, u, world, rng)
-        if pipeline.projection is not None:
-            nxt = pipeline.projection.project(nxt, world)
-        check_finite(nxt, f"pose at step {k + 1}")
         if not active.all():
             nxt[~active] = poses[~active]
             u[~active] = 0.0
 
-        rms = formation_error(nxt, fs)
-        gd = goal_distances(nxt, fs, world.goals)
-        pc, contacts, margin, group = _count_static(nxt, world)
-        r = step_reward(
-            nxt, u, fs, world.goals, world.obstacles, world.d_min, world.d_safe, weights,
-            rms_error=rms, goal_dist=gd, robot_collisions=pc, margin_violations=margin,
-        )
-        err_sum += np.where(active, rms.mean(-1), 0.0)
-        reward += np.where(active, r, 0.0)
+        sm = step_metrics(nxt, u, world, weights)
+        err_sum += np.where(active, sm.rms.mean(-1), 0.0)
+        reward += np.where(active, sm.reward, 0.0)
         effort += np.where(active, (u**2).sum(-1).mean(-1), 0.0)
-        collisions += np.where(active, pc + contacts, 0)
-        violations += np.where(active, margin + group, 0)
+        collisions += np.where(active, sm.collisions, 0)
+        violations += np.where(active, sm.violations, 0)
         if record:
             rec_poses[:, k + 1] = nxt
             rec_controls[:, k] = u
 
-        done = active & (gd <= world.goal_radius).all(-1)
+        done = active & sm.at_goal
         steps[done] = k + 1
         success |= done
         active &= ~done

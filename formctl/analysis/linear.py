@@ -20,7 +20,7 @@ for i.i.d. uniform residuals; `hinf_gain` is the l2 gain (python-control's syste
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import casadi as ca
@@ -481,26 +481,20 @@ def pipeline_step_jacobians(
     (A, B, x_ref) : ndarray (3N, 3N), ndarray (3N, 2N), ndarray (3N,)
         With ``x`` stacked ``[x_i, y_i, theta_i]`` and ``w`` stacked ``[v_i, omega_i]``.
     """
-    from formctl.dynamics import clip_controls, unicycle_step
+    from formctl.pipeline import UnicyclePlant
 
     n = world.n_robots
     nx, nw = 3 * n, 2 * n
     batch = 1 + 2 * (nx + nw)
     wb = world.take(np.zeros(batch, dtype=int))
     poses = np.array(wb.start, dtype=float)
-    gstate = pipeline.guidance.reset(wb, poses)
+    pipe = replace(pipeline, corrector=None, gate=None)  # ``w`` takes the residual's place, ungated
+    gstate = pipe.reset(wb, poses)
+    plant = UnicyclePlant()  # the nominal plant, whatever the pipeline's disturbance or mismatch
 
     def step(p: np.ndarray, w: np.ndarray, state: Any) -> tuple[np.ndarray, Any]:
-        u, state = pipeline.guidance.command(p, wb, state)
-        u = u + w.reshape(batch, n, 2) * wb.bounds
-        for term in pipeline.control_terms:
-            u = term.apply(p, u, wb)
-        if pipeline.safety_filter is not None:
-            u = pipeline.safety_filter.filter(p, u, wb).controls
-        nxt = unicycle_step(p, clip_controls(u, wb.v_max, wb.omega_max), wb.dt)
-        if pipeline.projection is not None:
-            nxt = pipeline.projection.project(nxt, wb)
-        return nxt, state
+        res = pipe.step(p, wb, state, residual=w.reshape(batch, n, 2) * wb.bounds, plant=plant)
+        return res.poses, res.guidance_state
 
     zeros = np.zeros((batch, nw))
     for _ in range(int(warmup)):

@@ -26,17 +26,9 @@ import numpy as np
 from gymnasium import spaces
 
 from formctl.builder import PipelineSpec, build_pipeline
-from formctl.dynamics import GaussianDisturbance, check_finite, clip_controls
+from formctl.dynamics import GaussianDisturbance, check_finite
 from formctl.errors import ConfigError, StateError
-from formctl.kabsch import formation_error
-from formctl.metrics import (
-    RewardWeights,
-    goal_distances,
-    obstacle_contacts,
-    obstacle_margin_violations,
-    robot_pair_collisions,
-    step_reward,
-)
+from formctl.metrics import RewardWeights, static_counts, step_metrics
 from formctl.pipeline import Pipeline
 from formctl.rl.mismatch import Mismatch, MismatchPlant
 from formctl.rl.observations import local_observations, observation_bounds
@@ -193,10 +185,10 @@ class FormationVecEnv:
         b = self.world.batch
         self.rngs = [np.random.default_rng([1, int(s)]) for s in seeds]
         self.poses = self.world.start.copy()
-        self.gstate = self.pipeline.guidance.reset(self.world, self.poses)
+        self.gstate = self.pipeline.reset(self.world, self.poses)
         self.k = np.zeros(b, dtype=np.int64)
         self.ep_reward = np.zeros(b)
-        self.ep_collisions = np.zeros(b, dtype=np.int64)
+        self.ep_collisions = static_counts(self.poses, self.world).collisions.astype(np.int64)
         self.ep_err = np.zeros(b)
         lo, hi = observation_bounds(self.world.workspace)
         self.obs_low, self.obs_high = lo, hi
@@ -238,7 +230,7 @@ class FormationVecEnv:
         self.poses[index] = new.start
         self.k[index] = 0
         self.ep_reward[index] = 0.0
-        self.ep_collisions[index] = 0
+        self.ep_collisions[index] = static_counts(new.start, new).collisions
         self.ep_err[index] = 0.0
         if self.gstate is not None:  # stateful guidance: reset only the restarted environments
             sub = self.pipeline.guidance.reset(self.world.take(index), self.poses[index])
@@ -251,34 +243,19 @@ class FormationVecEnv:
         if action.shape != self.poses.shape[:2] + (2,):
             raise StateError(f"action: expected shape {self.poses.shape[:2] + (2,)}, got {action.shape}")
         check_finite(action, "action")
-        pipe, world = self.pipeline, self.world
-        u_g, self.gstate = pipe.guidance.command(self.poses, world, self.gstate)
-        lam = pipe.gate.gate(self.poses, world)
-        u = u_g + lam[..., None] * scale_action(action, world, self.config.residual_scale)
-        for term in pipe.control_terms:
-            u = term.apply(self.poses, u, world)
-        if pipe.safety_filter is not None:
-            u = pipe.safety_filter.filter(self.poses, u, world).controls
-        u = clip_controls(u, world.v_max, world.omega_max)
-        nxt = pipe.plant.step(self.poses, u, world, self.rngs)
-        if pipe.projection is not None:
-            nxt = pipe.projection.project(nxt, world)
-        check_finite(nxt, "pose")
-        rms = formation_error(nxt, world.formations)
-        gd = goal_distances(nxt, world.formations, world.goals)
-        pc = robot_pair_collisions(nxt, world.d_min)
-        margin = obstacle_margin_violations(nxt, world.obstacles, world.d_safe)
-        contacts = obstacle_contacts(nxt, world.obstacles, world.robot_radius)
-        reward = step_reward(
-            nxt, u, world.formations, world.goals, world.obstacles, world.d_min, world.d_safe, self.weights,
-            rms_error=rms, goal_dist=gd, robot_collisions=pc, margin_violations=margin,
+        world = self.world
+        res = self.pipeline.step(
+            self.poses, world, self.gstate, self.rngs, residual=scale_action(action, world, self.config.residual_scale)
         )
+        nxt, self.gstate = res.poses, res.guidance_state
+        sm = step_metrics(nxt, res.record.controls, world, self.weights)
+        reward = sm.reward
         self.poses = nxt
         self.k += 1
         self.ep_reward += reward
-        self.ep_collisions += pc + contacts
-        self.ep_err += rms.mean(-1)
-        terminated = (gd <= world.goal_radius).all(-1)
+        self.ep_collisions += sm.collisions
+        self.ep_err += sm.rms.mean(-1)
+        terminated = sm.at_goal.copy()
         truncated = (self.k >= self.horizon) & ~terminated
         episode = {
             "reward": self.ep_reward.copy(),
