@@ -4,13 +4,20 @@ Classical guidance plus an optimisation-based safety filter first; learned resid
 policies plug in as correctors. See DESIGN notes in ``docs/`` and the README.
 """
 
+from formctl.builder import PipelineSpec, build_pipeline
+from formctl.controller import Controller
 from formctl.errors import CheckpointError, ConfigError, FormctlError, SolverError, StateError
 from formctl.scenario import ScenarioConfig, World, build_world, load_scenario, paper_scenario, random_scenario
+from formctl.simulator import simulate
 
 __version__ = "0.1.0"
 
 __all__ = [
     "CheckpointError",
+    "Controller",
+    "PipelineSpec",
+    "build_pipeline",
+    "simulate",
     "ConfigError",
     "FormctlError",
     "ScenarioConfig",

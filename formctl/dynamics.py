@@ -14,6 +14,7 @@ import numpy as np
 from formctl.errors import StateError
 
 __all__ = [
+    "check_poses",
     "X",
     "Y",
     "THETA",
@@ -122,3 +123,33 @@ def check_finite(array: np.ndarray, what: str) -> None:
     if bad.any():
         b, n = np.argwhere(bad.reshape(array.shape[0], array.shape[1], -1).any(-1))[0]
         raise StateError(f"{what} of robot {n} in environment {b} is not finite: {array[b, n].tolist()}")
+
+
+def check_poses(poses: object, world: object, what: str = "poses") -> np.ndarray:
+    """Validate batched poses for ``world`` and return them as a float64 array.
+
+    Parameters
+    ----------
+    poses : array_like, shape (B, N, 3)
+        ``[x, y, theta]`` (m, rad) of the N robots of ``world`` in each of its B environments.
+    world : World
+    what : str
+        Names the argument in error messages.
+
+    Raises
+    ------
+    StateError
+        For a non-numeric array, a wrong shape (the message gives the expected one) or a
+        non-finite entry (the message names the robot and the environment).
+    """
+    n, b = world.n_robots, world.batch  # type: ignore[attr-defined]
+    try:
+        arr = np.asarray(poses, dtype=float)
+    except (TypeError, ValueError):
+        raise StateError(f"{what}: expected a numeric array of shape ({b}, {n}, 3)") from None
+    if arr.ndim != 3 or arr.shape[1:] != (n, 3) or arr.shape[0] != b:
+        hint = " (for one environment pass poses[None], or use formctl.Controller)" if arr.ndim == 2 else ""
+        raise StateError(f"{what}: expected shape ({b}, {n}, 3) for {b} environment(s) of {n} robots, "
+                         f"got {arr.shape}{hint}")
+    check_finite(arr, what)
+    return arr

@@ -32,7 +32,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from formctl.dynamics import wrap_angle
+from formctl.dynamics import check_poses, wrap_angle
 from formctl.guidance.virtual_structure import (
     VirtualStructureGains,
     default_track_gain,
@@ -318,6 +318,7 @@ class NmpcGuidance:
 
     def reset(self, world: World, poses: np.ndarray) -> NmpcState:
         """Plan reference paths and initialise the plans from ``poses`` ``(B, N, 3)``."""
+        poses = check_poses(poses, world)
         g = self.gains
         fit = kabsch_align(poses, world.formations)
         paths = plan_paths(world, fit.centroid, g.plan_margin)
@@ -335,6 +336,7 @@ class NmpcGuidance:
 
     def command(self, poses: np.ndarray, world: World, state: NmpcState) -> tuple[np.ndarray, NmpcState]:
         """Proposed controls ``(B, N, 2)`` (m/s, rad/s) and the next state."""
+        poses = check_poses(poses, world)
         g, h = self.gains, self.gains.horizon
         prob = self.problem(world)
         fit = kabsch_align(poses, world.formations)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from formctl._kernels import obstacle_repulsion, separation_velocity
-from formctl.dynamics import THETA, wrap_angle
+from formctl.dynamics import THETA, check_poses, wrap_angle
 from formctl.kabsch import centroids
 from formctl.scenario import World
 
@@ -86,7 +86,8 @@ class PotentialFieldGuidance:
     name: str = "paper"
 
     def reset(self, world: World, poses: np.ndarray) -> None:
-        """Stateless: returns ``None``."""
+        """Stateless: returns ``None`` (after checking ``poses``)."""
+        check_poses(poses, world)
         return None
 
     def desired_velocity(self, poses: np.ndarray, world: World) -> np.ndarray:
@@ -124,5 +125,6 @@ class PotentialFieldGuidance:
 
     def command(self, poses: np.ndarray, world: World, state: None) -> tuple[np.ndarray, None]:
         """Proposed controls ``(B, N, 2)``."""
+        poses = check_poses(poses, world)
         v = self.desired_velocity(poses, world)
         return desired_velocity_to_unicycle(v, poses, self.gains.k_heading, world.v_max, world.omega_max), None

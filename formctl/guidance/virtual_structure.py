@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.sparse.csgraph import shortest_path
 
-from formctl.dynamics import THETA, wrap_angle
+from formctl.dynamics import THETA, check_poses, wrap_angle
 from formctl.guidance.design import TrackingDesign
 from formctl.kabsch import KabschFit, kabsch_align
 from formctl.scenario import World
@@ -407,6 +407,7 @@ class VirtualStructureGuidance:
 
     def reset(self, world: World, poses: np.ndarray) -> VirtualStructureState:
         """Plan the centroid paths from the Kabsch frame of ``poses`` ``(B, N, 3)``."""
+        poses = check_poses(poses, world)
         fit = kabsch_align(poses, world.formations)
         paths = plan_paths(world, fit.centroid, self.gains.plan_margin)
         seg = np.linalg.norm(np.diff(paths, axis=-2), axis=-1)
@@ -440,6 +441,7 @@ class VirtualStructureGuidance:
         self, poses: np.ndarray, world: World, state: VirtualStructureState
     ) -> tuple[np.ndarray, VirtualStructureState]:
         """Proposed controls ``(B, N, 2)`` (m/s, rad/s) and the next state."""
+        poses = check_poses(poses, world)
         g = self.gains
         fit = kabsch_align(poses, world.formations)
         v, rate, progress = self.body_command(fit, poses, world, state)
