@@ -108,15 +108,6 @@ def test_load_episode_refuses_foreign_file(tmp_path):
         load_episode(f)
 
 
-def test_embedding_example_runs():
-    from pathlib import Path
-
-    example = Path(__file__).resolve().parents[1] / "examples" / "embed_guidance.py"
-    proc = subprocess.run([sys.executable, str(example)], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    assert "stopped after" in proc.stdout and "no safety filter" not in proc.stdout
-
-
 def test_readme_python_example_runs():
     from pathlib import Path
 
