@@ -2,10 +2,11 @@
 
 Importing ``formctl.rl`` imports neither torch nor gymnasium; the submodules that need them
 (`formctl.rl.td3`, `formctl.rl.env`, `formctl.rl.residual`, `formctl.rl.train`) import them
-themselves, so the numpy parts (`formctl.rl.observations`, `formctl.rl.mismatch`) run without
-the ``rl`` extra.
+themselves, so the numpy parts (`formctl.rl.observations`, `formctl.rl.mismatch`,
+`formctl.rl.actions`, and the exported policies of `formctl.rl.exported`) run without the
+``rl`` extra.
 """
 
 from __future__ import annotations
 
-__all__ = ["observations", "mismatch", "env", "td3", "residual", "train"]
+__all__ = ["observations", "mismatch", "actions", "env", "td3", "residual", "train"]

@@ -38,10 +38,11 @@ from formctl.metrics import (
     step_reward,
 )
 from formctl.pipeline import Pipeline
+from formctl.rl.actions import scale_action
 from formctl.rl.mismatch import Mismatch, MismatchPlant
 from formctl.rl.observations import local_observations, observation_bounds
 from formctl.safety.gate import ConstantGate, ResidualGate
-from formctl.scenario import ScenarioConfig, World, build_world, random_scenario
+from formctl.scenario import ScenarioConfig, build_world, random_scenario
 
 __all__ = [
     "EnvConfig",
@@ -134,11 +135,6 @@ def make_pipeline(cfg: EnvConfig) -> Pipeline:
     if not mm.nominal:
         pipe.plant = MismatchPlant(mm, GaussianDisturbance() if cfg.noise else None)
     return pipe
-
-
-def scale_action(action: np.ndarray, world: World, residual_scale: float = 1.0) -> np.ndarray:
-    """Map an action in [-1, 1] to the residual ``(B, N, 2)`` in m/s and rad/s (the one place it happens)."""
-    return np.clip(action, -1.0, 1.0) * (world.bounds * residual_scale)
 
 
 @dataclass

@@ -23,7 +23,7 @@ import torch
 
 from formctl.errors import CheckpointError
 from formctl.io import atomic_write
-from formctl.rl.env import scale_action
+from formctl.rl.actions import scale_action
 from formctl.rl.observations import OBS_DIM, local_observations
 from formctl.rl.td3 import Actor
 from formctl.scenario import World

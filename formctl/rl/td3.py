@@ -4,7 +4,7 @@ The difference is four fields of `AlgoConfig` (see `AlgoConfig.ddpg`): one criti
 two, no target smoothing, actor delay 1 instead of 2, OU instead of Gaussian exploration.
 The update rule is the single function `update`; networks and optimisers live in `Agent`,
 the replay buffer in `ReplayBuffer`. Actions are in [-1, 1]; they are scaled to physical
-units only by `formctl.rl.env.scale_action`.
+units only by `formctl.rl.actions.scale_action`.
 """
 
 from __future__ import annotations
