@@ -25,6 +25,7 @@ SUBCOMMANDS = (
     "formctl.commands.eval",
     "formctl.commands.ablate",
     "formctl.commands.reproduce",
+    "formctl.commands.export",
 )
 
 

@@ -37,8 +37,9 @@ CONTROLLERS: dict[str, str] = {
     "zero": "formctl.correctors:ZeroResidual",
 }
 
-#: Loads a corrector from a checkpoint path (``--controller PATH``).
-CHECKPOINT_LOADER = "formctl.rl.residual:load_corrector"
+#: Loads a corrector from a policy file (``--controller PATH``): ``.npz`` and ``.onnx`` exports
+#: without torch, anything else (``.pt``) through `formctl.rl.residual.load_corrector`.
+CHECKPOINT_LOADER = "formctl.rl.exported:load_policy_file"
 
 _KINDS = {"guidance": GUIDANCE, "filter": FILTERS, "projection": PROJECTIONS, "controller": CONTROLLERS}
 
