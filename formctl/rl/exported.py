@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -325,16 +326,21 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     """Every array of ``path``, read eagerly without pickle; `CheckpointError` on anything else."""
     if not path.is_file():
         raise CheckpointError(f"{path}: no such policy file")
+    with open(path, "rb") as fh:
+        head = fh.read(6)
+    if head.startswith(b"\x80"):  # the pickle PROTO opcode (protocols 2-5)
+        raise CheckpointError(f"{path}: refused, it needs pickle to load (exported policies never do)")
+    if not head.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+        kind = "a single .npy array" if head == b"\x93NUMPY" else "not a zip archive"
+        raise CheckpointError(f"{path}: not a readable .npz file ({kind})")
     try:
         with np.load(path, allow_pickle=False) as z:
             return {key: z[key] for key in z.files}
-    except AttributeError:  # np.load gave a plain array (an .npy file), which has no .files or context manager
-        raise CheckpointError(f"{path}: not a formctl .npz policy (a single array, no keys)") from None
     except ValueError as exc:
-        if "pickle" in str(exc):
+        if "pickle" in str(exc):  # an object array inside the archive
             raise CheckpointError(f"{path}: refused, it needs pickle to load (exported policies never do)") from None
         raise CheckpointError(f"{path}: not a readable .npz file ({exc})") from None
-    except (OSError, EOFError, zipfile.BadZipFile, KeyError, RuntimeError) as exc:
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError, RuntimeError) as exc:
         first = (str(exc).splitlines() or [type(exc).__name__])[0]
         raise CheckpointError(f"{path}: not a readable .npz file ({type(exc).__name__}: {first})") from None
 
