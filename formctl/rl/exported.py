@@ -108,6 +108,21 @@ def _check_scale(value: float) -> float:
     return scale
 
 
+def _scale_and_meta(scale: Any, meta: str, where: str) -> tuple[float, dict[str, Any]]:
+    """``residual_scale`` and ``meta`` as stored in a file; errors start with ``where`` (``"FILE: key"``)."""
+    try:
+        value = _check_scale(float(scale))
+    except ValueError as exc:
+        raise CheckpointError(f"{where} 'residual_scale' {exc}") from None
+    try:
+        doc = json.loads(meta)
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{where} 'meta' is not JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{where} 'meta' must be a JSON object, got {type(doc).__name__}")
+    return value, doc
+
+
 class _Exported:
     """What both exported forms share: the `Corrector` residual on top of ``action``."""
 
@@ -115,7 +130,26 @@ class _Exported:
     residual_scale: float
     meta: dict[str, Any]
 
-    def action(self, obs: np.ndarray) -> np.ndarray:  # pragma: no cover - overridden
+    def action(self, obs: np.ndarray) -> np.ndarray:
+        """Actions of the actor.
+
+        Parameters
+        ----------
+        obs : ndarray, shape (..., 18)
+            Local observations (`formctl.rl.observations.local_observations`).
+
+        Returns
+        -------
+        ndarray, shape (..., 2), float64
+            Actions in [-1, 1].
+        """
+        obs = np.asarray(obs)
+        if obs.shape[-1:] != (OBS_DIM,):
+            raise ConfigError(f"{self.name}: observations must have last axis {OBS_DIM}, got shape {obs.shape}")
+        return self._forward(obs)
+
+    def _forward(self, obs: np.ndarray) -> np.ndarray:  # pragma: no cover - overridden
+        """Actions ``(..., 2)`` float64 of checked observations ``(..., 18)``."""
         raise NotImplementedError
 
     def residual(self, poses: np.ndarray, world: World, u_guide: np.ndarray | None) -> np.ndarray:
@@ -200,22 +234,7 @@ class NumpyPolicy(_Exported):
         """Hidden layer widths."""
         return tuple(w.shape[0] for w in self.weights[:-1])
 
-    def action(self, obs: np.ndarray) -> np.ndarray:
-        """Actions of the actor.
-
-        Parameters
-        ----------
-        obs : ndarray, shape (..., 18)
-            Local observations (`formctl.rl.observations.local_observations`).
-
-        Returns
-        -------
-        ndarray, shape (..., 2), float64
-            Actions in [-1, 1].
-        """
-        obs = np.asarray(obs)
-        if obs.shape[-1:] != (OBS_DIM,):
-            raise ConfigError(f"{self.name}: observations must have last axis {OBS_DIM}, got shape {obs.shape}")
+    def _forward(self, obs: np.ndarray) -> np.ndarray:
         x = obs.astype(self.dtype) * self._scale
         last = len(self._wt) - 1
         for k, (wt, b) in enumerate(zip(self._wt, self._b)):
@@ -308,17 +327,8 @@ class NumpyPolicy(_Exported):
         problem = _layer_problem(weights, biases, data["obs_scale"])
         if problem is not None:
             raise CheckpointError(f"{path}: key {problem[0]!r} {problem[1]}")
-        try:
-            scale = _check_scale(scalar("residual_scale", float))
-        except ValueError as exc:
-            raise CheckpointError(f"{path}: key 'residual_scale' {exc}") from None
+        scale, meta = _scale_and_meta(scalar("residual_scale", float), scalar("meta", str), f"{path}: key")
         stored_name = scalar("name", str)
-        try:
-            meta = json.loads(scalar("meta", str))
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(f"{path}: key 'meta' is not JSON ({exc})") from None
-        if not isinstance(meta, dict):
-            raise CheckpointError(f"{path}: key 'meta' must be a JSON object, got {type(meta).__name__}")
         return cls(weights, biases, data["obs_scale"], scale, name or stored_name, meta, dtype)
 
 
@@ -380,22 +390,7 @@ class OnnxPolicy(_Exported):
         self.residual_scale = float(residual_scale)
         self.name, self.meta = str(name), dict(meta or {})
 
-    def action(self, obs: np.ndarray) -> np.ndarray:
-        """Actions of the actor.
-
-        Parameters
-        ----------
-        obs : ndarray, shape (..., 18)
-            Local observations (`formctl.rl.observations.local_observations`).
-
-        Returns
-        -------
-        ndarray, shape (..., 2), float64
-            Actions in [-1, 1].
-        """
-        obs = np.asarray(obs)
-        if obs.shape[-1:] != (OBS_DIM,):
-            raise ConfigError(f"{self.name}: observations must have last axis {OBS_DIM}, got shape {obs.shape}")
+    def _forward(self, obs: np.ndarray) -> np.ndarray:
         flat = np.ascontiguousarray(obs.reshape(-1, OBS_DIM), dtype=np.float32)
         (out,) = self.session.run([ONNX_OUTPUT], {ONNX_INPUT: flat})
         return np.asarray(out, np.float64).reshape(*obs.shape[:-1], ACT_DIM)
@@ -446,16 +441,7 @@ class OnnxPolicy(_Exported):
             raise CheckpointError(f"{path}: metadata 'format' is {props['format']!r}, not {EXPORT_FORMAT!r}")
         if props["version"] != str(EXPORT_VERSION):
             raise CheckpointError(f"{path}: metadata 'version' is {props['version']!r}, this formctl reads {EXPORT_VERSION}")
-        try:
-            scale = _check_scale(float(props["residual_scale"]))
-        except ValueError as exc:
-            raise CheckpointError(f"{path}: metadata 'residual_scale' {exc}") from None
-        try:
-            meta = json.loads(props["meta"])
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(f"{path}: metadata 'meta' is not JSON ({exc})") from None
-        if not isinstance(meta, dict):
-            raise CheckpointError(f"{path}: metadata 'meta' must be a JSON object")
+        scale, meta = _scale_and_meta(props["residual_scale"], props["meta"], f"{path}: metadata")
         _check_io(path, session.get_inputs(), ONNX_INPUT, OBS_DIM)
         _check_io(path, session.get_outputs(), ONNX_OUTPUT, ACT_DIM)
         policy = cls(session, scale, name or props["name"], meta)
