@@ -63,7 +63,9 @@ def run(guidance: str, seed: int = 0, max_steps: int = 4000) -> dict[str, float]
     poses = start_poses()
     ctl.reset(poses)
     worst_pair, worst_body, worst_u = np.inf, np.inf, 0.0
-    for step in range(1, max_steps + 1):
+    step = 0
+    while step < max_steps:
+        step += 1
         u = ctl(poses)
         worst_u = max(worst_u, float(np.max(np.abs(u) / [world.v_max, world.omega_max])))
         poses = rk4_unicycle(poses, u, DT)
