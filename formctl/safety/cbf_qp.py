@@ -15,12 +15,21 @@ Order of attempts, per environment (never the unfiltered proposal):
 2. *hard QP* through the chosen qpsolvers backend (rows that hold for every ``v`` in the
    box are dropped first: exactly redundant), warm-started from the last step where the
    backend uses it, and re-checked here to 1e-6 independently of the backend;
-3. *slack-relaxed QP*: rows that hold at the current state stay hard, rows already violated
-   (after a disturbance) get one shared slack with penalty ``slack_penalty``; ``v = 0``
-   is feasible for it, so it always has a solution; accepted if, re-checked, its worst
-   violation is no larger than braking's;
+3. *relaxed QP, by priority* (`_relaxed`): hard rows are the CBF rows of the barriers that hold
+   now and, for every barrier already violated, ``A v >= 0`` (its tangent bound: it ends no lower
+   than braking would leave it); together they imply "no new physical contact" (robot pairs
+   ``>= d_min``, bodies outside obstacles, inside the workspace), see `_contact_rows`. Only the
+   violated CBF rows are relaxed, one shared slack per priority class (`PRIORITY`: obstacle and
+   workspace margins, then robot pairs, then formation pairs), class by class, each slack fixed
+   at its minimum before the next; ``v = 0`` is feasible for every stage. Every answer is
+   re-checked here; the speeds are then scaled toward 0 (a blend with braking, exact because the
+   rows are linear) until every contact row holds without tolerance;
 4. *braking*: ``v = 0`` (heading rate kept), which leaves every position, hence every
    barrier, unchanged in the nominal plant.
+
+The heading rate never enters a row: the Euler step moves the position by ``dt v e(theta_k)``
+with the *current* heading, so the omega that `steer_blocked` chooses after the speeds are
+certified changes only the next heading, and the statements above hold for the returned controls.
 
 The decentralised filter gives every robot its own one-variable problem over the rows it
 senses (`formctl.safety.barriers.decentral_rows`); a one-dimensional QP is a projection on an
@@ -69,16 +78,28 @@ def row_violation(A: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.maximum(b - np.einsum("...rn,...n->...r", A, v), 0.0)
 
 
-def _check_inputs(poses: np.ndarray, controls: np.ndarray, world: World) -> None:
-    n = world.n_robots
-    if poses.ndim != 3 or poses.shape[1:] != (n, 3):
-        raise StateError(f"filter: poses must have shape (B, {n}, 3), got {poses.shape}")
-    if controls.shape != poses.shape[:2] + (2,):
-        raise StateError(f"filter: controls must have shape {poses.shape[:2] + (2,)}, got {controls.shape}")
-    if poses.shape[0] != world.batch:
-        raise StateError(f"filter: {poses.shape[0]} environments in poses, world has {world.batch}")
-    check_finite(poses, "filter: pose")
-    check_finite(controls, "filter: proposed control")
+def _as_real(array: Any, name: str) -> np.ndarray:
+    arr = np.asarray(array)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+                                   or arr.dtype == np.bool_):
+        raise StateError(f"filter: {name} must be an array of real numbers, got dtype {arr.dtype}")
+    return np.asarray(arr, dtype=float)
+
+
+def _check_inputs(poses: Any, controls: Any, world: World) -> tuple[np.ndarray, np.ndarray]:
+    """``poses (B, N, 3)`` and ``controls (B, N, 2)`` as float arrays, or `StateError` naming the argument."""
+    n, bsz = world.n_robots, world.batch
+    poses, controls = _as_real(poses, "poses"), _as_real(controls, "controls")
+    for name, arr, k in (("poses", poses, 3), ("controls", controls, 2)):
+        if arr.shape == (n, k):
+            raise StateError(f"filter: {name} must be batched, shape ({bsz}, {n}, {k}); got one environment's "
+                             f"{arr.shape}: pass {name}[None]")
+        if arr.ndim != 3 or arr.shape != (bsz, n, k):
+            raise StateError(f"filter: {name} must have shape ({bsz}, {n}, {k}) (environments, robots, "
+                             f"{'x y theta' if k == 3 else 'v omega'}), got {arr.shape}")
+    check_finite(poses, "filter: poses")
+    check_finite(controls, "filter: controls")
+    return poses, controls
 
 
 def _box_needed(A: np.ndarray, b: np.ndarray, v_max: float) -> np.ndarray:
@@ -127,6 +148,47 @@ def _violated(rows_h: np.ndarray) -> np.ndarray:
     return rows_h < 0.0
 
 
+#: Relaxation order of the violated margin rows, by barrier kind (0 robot pair, 1 obstacle,
+#: 2 formation pair, 3 workspace): the first class gets the least slack.
+PRIORITY: tuple[tuple[int, ...], ...] = ((1, 3), (0,), (2,))
+
+
+def _central_kinds(world: World, params: BarrierParams) -> np.ndarray:
+    """Barrier kind ``(R,)`` of every row of `central_rows` (and of the kernel, same order)."""
+    n, m, nl = world.n_robots, world.formations.n_formations, world.obstacles.shape[1]
+    parts = [np.zeros(n * (n - 1) // 2), np.ones(n * nl), np.full(m * (m - 1) // 2, 2)]
+    if params.workspace:
+        parts.append(np.full(4 * n, 3))
+    return np.concatenate(parts).astype(np.int64)
+
+
+def _contact_rows(h: np.ndarray, kind: np.ndarray, world: World, params: BarrierParams,
+                  share: np.ndarray | float = 1.0) -> np.ndarray:
+    """Right-hand sides ``b_c`` of the "no new physical contact" rows ``A v >= b_c`` (same ``A``).
+
+    A contact clearance is the barrier plus a constant (``h + buffer`` for a robot pair, centres
+    ``>= d_min``; ``h + d_safe + buffer - robot_radius`` for a body and an obstacle; ``h`` itself for
+    the workspace, whose margin is the body), so its tangent row has the barrier's ``A`` and
+    ``b_c = -share * max(clearance, 0)`` (an existing contact may not deepen). Formation pairs have
+    no contact (``-inf``). The hard rows of the fallback imply these whenever the offsets are
+    >= 0; they are checked, and enforced exactly, on every fallback answer.
+    """
+    off = np.array([params.buffer, world.d_safe + params.buffer - world.robot_radius, np.nan, 0.0])[kind]
+    clear = h + off
+    return np.where(kind == 2, -np.inf, -share * np.maximum(clear, 0.0))
+
+
+def _contact_blend(lhs: np.ndarray, bc: np.ndarray) -> np.ndarray:
+    """Largest ``t`` in [0, 1] per leading index with ``t lhs_r >= bc_r`` for every row ``r``.
+
+    ``lhs (..., R)`` is ``A v`` of a candidate, ``bc (..., R) <= 0`` (braking, ``t = 0``, meets every
+    row); the rows are linear, so ``t v`` is the certified blend of ``v`` and braking."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(lhs < bc, bc / np.where(lhs < 0.0, lhs, -1.0), 1.0)
+    t = np.clip(t, 0.0, 1.0).min(-1, initial=1.0)
+    t = np.where(t < 1.0, t * (1.0 - 1e-15), 1.0)  # bc / lhs may round a hair above the exact root
+    return np.where((t[..., None] * lhs < bc).any(-1), 0.0, t)
+
 
 def _certified_controls(
     poses: np.ndarray, controls: np.ndarray, v_prop: np.ndarray, v_safe: np.ndarray, world: World,
@@ -140,6 +202,7 @@ def _certified_controls(
     if steer:
         u[..., OMEGA] = steer_blocked(poses, v_prop, v_safe, u[..., OMEGA], world, params)
     return u
+
 
 @dataclass
 class CentralCbfFilter:
@@ -171,7 +234,7 @@ class CentralCbfFilter:
     def filter(self, poses: np.ndarray, controls: np.ndarray, world: World) -> FilterResult:
         """Certify ``controls (B, N, 2)`` at ``poses (B, N, 3)``; see the module docstring."""
         t0 = time.perf_counter()
-        _check_inputs(poses, controls, world)
+        poses, controls = _check_inputs(poses, controls, world)
         bsz, n = controls.shape[:2]
         vmax = world.v_max
         v = np.clip(controls[..., V], -vmax, vmax)
@@ -198,7 +261,7 @@ class CentralCbfFilter:
                 if m_e.min() >= -TOL:
                     out[e], solved[e], margin[e] = x, True, m_e
                     continue
-            out[e] = self._relaxed(Ae, be, h[e], v[e], vmax)
+            out[e] = self._relaxed(Ae, be, h[e], v[e], world)
             margin[e] = Ae @ out[e] - be
             slack[e] = np.maximum(-margin[e], 0.0).sum()
         self._warm = out  # a fresh array every call
@@ -219,29 +282,55 @@ class CentralCbfFilter:
             self._persistent = PersistentOsqp(central_pattern(world, self.params), world.v_max)
         return self._persistent
 
-    def _relaxed(self, A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, vmax: float) -> np.ndarray:
-        """Slack-relaxed solve for one environment, else braking; returns ``v (N,)``."""
-        n = len(v)
+    def reset(self) -> None:
+        """Forget the warm start and the persistent OSQP workspaces (start of a new run)."""
+        self._warm = None
+        self._persistent = None
+
+    def _relaxed(self, A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, world: World) -> np.ndarray:
+        """The fallback for one environment whose hard QP failed; returns ``v (N,)``, never worse than braking.
+
+        Hard rows: ``A v >= min(b, 0)``, i.e. the CBF row of every barrier that holds now and
+        ``A v >= 0`` (not lower than braking leaves it) for every violated one; braking meets them,
+        and they imply every contact row (`_contact_rows`). The violated rows ``A v >= b`` are
+        relaxed class by class in `PRIORITY` order with one shared slack each (penalty
+        ``slack_penalty``); a class's measured worst shortfall is then fixed for the classes after
+        it. Each backend answer is re-checked against the hard rows (1e-6) and finally blended
+        with braking until every contact row holds exactly; a failed first stage brakes, a failed
+        later stage keeps the last certified stage.
+        """
+        n, vmax = len(v), world.v_max
+        kind = _central_kinds(world, self.params)
         soft = _violated(h)
-        hard = ~soft & _box_needed(A, b, vmax)
-        brake = np.zeros(n)
-        worst_brake = row_violation(A, b, brake).max(initial=0.0)
-        if soft.any():
-            k = int(soft.sum())
-            G = np.vstack([np.hstack([-A[hard], np.zeros((int(hard.sum()), 1))]),
-                           np.hstack([-A[soft], -np.ones((k, 1))])])
-            hv = np.concatenate([-b[hard], -b[soft]])
+        hard_b = np.minimum(b, 0.0)
+        hard = _box_needed(A, hard_b, vmax)
+        backend = "osqp" if self.solver in PERSISTENT else self.solver
+        G_fix, h_fix = [-A[hard]], [-hard_b[hard]]
+        best = np.zeros(n)
+        for cls in PRIORITY:
+            rows = soft & np.isin(kind, cls)
+            if not rows.any():
+                continue
+            k_hard = sum(len(g) for g in G_fix)
+            G = np.vstack([np.hstack([np.vstack(G_fix), np.zeros((k_hard, 1))]),
+                           np.hstack([-A[rows], -np.ones((int(rows.sum()), 1))])])
+            hv = np.concatenate(h_fix + [-b[rows]])
             P = np.diag(np.r_[np.ones(n), self.slack_penalty])
-            q = np.r_[-v, 0.0]
-            smax = max(float(b[soft].max()), 0.0) + 1.0
-            backend = "osqp" if self.solver in PERSISTENT else self.solver
-            res = solve_qp(backend, P, q, G, hv, np.r_[np.full(n, -vmax), 0.0], np.r_[np.full(n, vmax), smax])
-            if res.found:
-                x = np.clip(res.x[:n], -vmax, vmax)
-                viol = row_violation(A, b, x)
-                if (viol[hard] <= TOL).all() and viol.max(initial=0.0) <= worst_brake + TOL:
-                    return x
-        return brake
+            smax = float(b[rows].max()) + 1.0
+            res = solve_qp(backend, P, np.r_[-v, 0.0], G, hv, np.r_[np.full(n, -vmax), 0.0],
+                           np.r_[np.full(n, vmax), smax])
+            self.qp_seconds += res.seconds
+            if not res.found:
+                break
+            x = np.clip(res.x[:n], -vmax, vmax)
+            if row_violation(A, hard_b, x).max(initial=0.0) > TOL:
+                break  # re-checked here: the hard rows (not worse than braking) must hold
+            best = x
+            short = row_violation(A[rows], b[rows], x).max()
+            G_fix.append(-A[rows])
+            h_fix.append(-(b[rows] - short - 1e-9))
+        bc = _contact_rows(h, kind, world, self.params)
+        return _contact_blend(A @ best, bc) * best
 
 
 @dataclass
@@ -269,6 +358,10 @@ class DecentralCbfFilter:
     name: str = "decentral"
     qp_seconds: float = field(default=0.0, init=False, repr=False)
 
+    def reset(self) -> None:
+        """Nothing to forget: the decentral filter keeps no state between calls (for symmetry with
+        `CentralCbfFilter.reset`)."""
+
     def reach(self, world: World) -> float:
         """Smallest sensing radius that keeps the guarantee in ``world``, metres."""
         move = world.dt * world.v_max / self.params.gamma
@@ -277,7 +370,7 @@ class DecentralCbfFilter:
     def filter(self, poses: np.ndarray, controls: np.ndarray, world: World) -> FilterResult:
         """Certify ``controls (B, N, 2)`` at ``poses (B, N, 3)`` robot by robot."""
         t0 = time.perf_counter()
-        _check_inputs(poses, controls, world)
+        poses, controls = _check_inputs(poses, controls, world)
         if self.sensing_radius < self.reach(world):
             raise ConfigError(
                 f"sensing_radius: {self.sensing_radius} m is below {self.reach(world):.3f} m, the distance within "
@@ -299,7 +392,10 @@ class DecentralCbfFilter:
         if bad.any():
             rows = decentral_rows(poses, world, self.params, self.sensing_radius) if rows is None else rows
             A, b = rows.A, rows.b
-            out[bad] = _relaxed_1d(A[bad], b[bad], rows.h[bad], v[bad], vmax)
+            out[bad] = _relaxed_1d(A[bad], b[bad], rows.h[bad], rows.kind, v[bad], vmax)
+            share = np.where(rows.kind == 0, 0.5, 1.0)  # a pair's contact row is shared half and half
+            bc = _contact_rows(rows.h[bad], rows.kind, world, self.params, share)
+            out[bad] *= _contact_blend(A[bad] * out[bad][:, None], bc)
         if rows is not None:
             short = (b - A * out[..., None]).clip(min=0.0).sum(-1)
             active = ((np.abs(A * out[..., None] - b) <= TOL) & (A != 0)).sum(-1)
@@ -413,14 +509,18 @@ def _interval(A: np.ndarray, b: np.ndarray, vmax: float) -> tuple[np.ndarray, np
     return lo, hi, zero_bad
 
 
-def _relaxed_1d(A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, vmax: float) -> np.ndarray:
-    """Exact slack-relaxed solution for single robots ``(K, R)``: rows satisfied now stay hard, the
-    worst shortfall of the violated rows is minimised (the limit of an infinite slack penalty),
-    ties broken toward the proposal ``v (K,)``. Braking (0) is a candidate, so the answer is never
-    worse than braking."""
+def _relaxed_1d(A: np.ndarray, b: np.ndarray, h: np.ndarray, kind: np.ndarray, v: np.ndarray,
+                vmax: float) -> np.ndarray:
+    """Exact fallback for single robots ``(K, R)`` (`CentralCbfFilter._relaxed` in one variable).
+
+    Hard: rows satisfied now, and ``a v >= 0`` for every violated row (not worse than braking);
+    then, class by class in `PRIORITY` order, the worst shortfall of the violated rows of the class
+    is minimised (the limit of an infinite slack penalty), ties broken toward the proposal
+    ``v (K,)``. The optimum lies among the interval ends, 0, ``v``, each violated row's zero
+    crossing and each pair's crossing, so those candidates are compared exactly.
+    """
     soft = (h < 0.0) & np.isfinite(b)
-    lo, hi, _ = _interval(np.where(soft, 0.0, A), np.where(soft, -np.inf, b), vmax)
-    # candidates: interval ends, 0, each violated row's zero crossing, each pair's crossing
+    lo, hi, _ = _interval(A, np.where(soft, 0.0, b), vmax)  # braking (0) lies in [lo, hi]
     with np.errstate(divide="ignore", invalid="ignore"):
         cross = np.where(soft & (A != 0), b / A, 0.0)
         da = A[:, :, None] - A[:, None, :]
@@ -428,8 +528,12 @@ def _relaxed_1d(A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, vmax
     cand = np.concatenate([lo[:, None], hi[:, None], np.zeros((len(v), 1)), v[:, None], cross,
                            pair.reshape(len(v), -1)], axis=1)
     cand = np.clip(cand, lo[:, None], hi[:, None])
-    short = np.where(soft[:, None, :], b[:, None, :] - A[:, None, :] * cand[:, :, None], 0.0).max(-1).clip(min=0.0)
-    score = short + 1e-9 * np.abs(cand - v[:, None])
+    short = np.where(soft[:, None, :], b[:, None, :] - A[:, None, :] * cand[:, :, None], 0.0).clip(min=0.0)
+    ok = np.ones(cand.shape, dtype=bool)
+    for cls in PRIORITY:
+        s = np.where(ok, np.where(np.isin(kind, cls), short, 0.0).max(-1), np.inf)
+        ok &= s <= s.min(-1, keepdims=True) + 1e-12
+    score = np.where(ok, np.abs(cand - v[:, None]), np.inf)
     return cand[np.arange(len(v)), score.argmin(-1)]
 
 
