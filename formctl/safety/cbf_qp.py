@@ -220,6 +220,12 @@ class CentralCbfFilter:
     steer : bool
         Turn robots the filter has slowed along the blocking barrier (`steer_blocked`);
         ``False`` gives the plain minimally invasive filter (heading rate only clipped).
+
+    State between calls: the last certified speeds (``_warm``, the warm start of the backends
+    that use one; rebuilt when the batch shape changes) and, for ``osqp-persistent``, one OSQP
+    workspace per environment. They change how fast a backend converges (and its answer within
+    its tolerance), never what is certified; call `reset` before reusing one filter object for an unrelated run (a new
+    episode, another world) to start cold and reproducibly.
     """
 
     solver: str
@@ -349,6 +355,8 @@ class DecentralCbfFilter:
         the joint guarantee: rows beyond it can never bind (checked per call).
     steer : bool
         As for `CentralCbfFilter`.
+
+    It keeps no state between calls; `reset` exists for symmetry and does nothing.
     """
 
     solver: str = "exact"
