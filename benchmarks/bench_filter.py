@@ -30,11 +30,12 @@ import time
 import numpy as np
 
 from formctl.builder import PipelineSpec, build_pipeline
+from formctl.generators import paper_scenario, random_scenario
 from formctl.safety.barriers import BarrierParams, central_pattern, central_rows
 from formctl.safety.cbf_qp import TOL, make_central_filter, make_decentral_filter, row_violation
 from formctl.safety.solvers import DEFAULT_SOLVER, PERSISTENT, PersistentOsqp, installed_solvers, solve_qp
-from formctl.scenario import build_world, paper_scenario, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 
 def collect(n_random: int, stride: int) -> list[tuple]:

@@ -16,10 +16,11 @@ import time
 
 import numpy as np
 
+from formctl.generators import paper_scenario, random_scenario
 from formctl.guidance.nmpc import NmpcGuidance
 from formctl.pipeline import Pipeline
-from formctl.scenario import build_world, paper_scenario, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 
 def main() -> None:

@@ -14,11 +14,12 @@ import argparse
 import math
 import time
 
+from formctl.generators import random_scenario
 from formctl.guidance import PotentialFieldGuidance
 from formctl.kabsch import KabschProjection
 from formctl.pipeline import Pipeline
-from formctl.scenario import build_world, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 
 def loop_step(poses, world, b, gains):

@@ -18,9 +18,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from formctl.generators import random_scenario
 from formctl.rl.env import EnvConfig, FormationVecEnv
 from formctl.rl.td3 import Agent, AlgoConfig, ReplayBuffer, update
-from formctl.scenario import random_scenario
 
 
 def fill(buf: ReplayBuffer, n: int, rng: np.random.Generator) -> None:

@@ -5,7 +5,9 @@ policies plug in as correctors. See DESIGN notes in ``docs/`` and the README.
 """
 
 from formctl.errors import CheckpointError, ConfigError, FormctlError, SolverError, StateError
-from formctl.scenario import ScenarioConfig, World, build_world, load_scenario, paper_scenario, random_scenario
+from formctl.generators import paper_scenario, random_scenario
+from formctl.scenario import ScenarioConfig, load_scenario
+from formctl.world import World, build_world, load_world
 
 __version__ = "0.1.0"
 
@@ -19,6 +21,7 @@ __all__ = [
     "World",
     "build_world",
     "load_scenario",
+    "load_world",
     "paper_scenario",
     "random_scenario",
     "__version__",

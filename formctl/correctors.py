@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from formctl.errors import ConfigError
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["RandomResidual", "ZeroResidual"]
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from formctl.errors import ConfigError
 from formctl.formations import FormationSet
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = [
     "EPISODE_KEYS",

@@ -18,7 +18,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from formctl.dynamics import GaussianDisturbance, unicycle_step, wrap_angle
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = [
     "Guidance",

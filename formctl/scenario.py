@@ -1,16 +1,16 @@
 """Scenario configuration: typed, frozen dataclasses filled from TOML, validated on load.
 
-A `ScenarioConfig` describes one scenario (the TOML contract of DESIGN.md). `build_world`
-compiles one or several scenarios that share their formation set into a batched `World`,
-the object every pipeline stage reads.
+A `ScenarioConfig` describes one scenario (the TOML contract of DESIGN.md). The presets and the
+random generator live in `formctl.generators`; `formctl.world.build_world` compiles scenarios
+into the batched `World` every pipeline stage reads.
 """
 
 from __future__ import annotations
 
 import math
 import tomllib
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -26,15 +26,13 @@ __all__ = [
     "FormationSpec",
     "ObstacleSpec",
     "ScenarioConfig",
-    "World",
     "load_scenario",
     "parse_scenario",
-    "paper_scenario",
-    "random_scenario",
-    "build_world",
     "validate_scenario",
+    "validate_layout",
     "scenario_to_toml",
-    "PRESETS",
+    "CHECKS",
+    "TOML_FIELDS",
 ]
 
 
@@ -198,6 +196,32 @@ def _offsets(value: Any, where: str) -> tuple[tuple[float, float], ...]:
     return tuple(_vector(v, 2, f"{where}[{i}]") for i, v in enumerate(value))  # type: ignore[misc]
 
 
+#: Converter-checkers of every scalar and vector field, by section: ``check(value, where)``
+#: returns the value or raises `ConfigError` naming ``where``. `parse_scenario` and
+#: `formctl.world.World.from_arrays` both check their inputs with these.
+CHECKS: dict[str, dict[str, Callable[[Any, str], Any]]] = {
+    "scenario": {
+        "name": _string,
+        "workspace": lambda v, w: _vector(v, 4, w),
+        "dt": _positive,
+        "horizon": _positive_int,
+        "goal_radius": _positive,
+    },
+    "robots": {"v_max": _positive, "omega_max": _positive, "radius": _nonneg},
+    "safety": {"d_min": _nonneg, "d_safe": _nonneg, "d_group": _nonneg},
+    "formations": {
+        "start": lambda v, w: _vector(v, 2, w),
+        "goal": lambda v, w: _vector(v, 2, w),
+        "shape": _string,
+        "offsets": _offsets,
+        "scale": _positive,
+        "heading": _number,
+        "name": _string,
+    },
+    "obstacles": {"center": lambda v, w: _vector(v, 2, w), "radius": _positive},
+}
+
+
 def parse_scenario(data: Mapping[str, Any], source: str = "scenario") -> ScenarioConfig:
     """Build and validate a `ScenarioConfig` from a parsed TOML mapping.
 
@@ -210,42 +234,19 @@ def parse_scenario(data: Mapping[str, Any], source: str = "scenario") -> Scenari
     for key in data:
         if key not in top:
             raise ConfigError(f"{source}: unknown top-level key {key!r} (known: {', '.join(sorted(top))})")
-    scen = _section(
-        ScenarioSection,
-        data.get("scenario", {}),
-        "scenario",
-        {
-            "name": _string,
-            "workspace": lambda v, w: _vector(v, 4, w),
-            "dt": _positive,
-            "horizon": _positive_int,
-            "goal_radius": _positive,
-        },
-    )
-    robots = _section(
-        RobotsSection, data.get("robots", {}), "robots", {"v_max": _positive, "omega_max": _positive, "radius": _nonneg}
-    )
-    safety = _section(
-        SafetySection, data.get("safety", {}), "safety", {"d_min": _nonneg, "d_safe": _nonneg, "d_group": _nonneg}
-    )
+    scen = _section(ScenarioSection, data.get("scenario", {}), "scenario", CHECKS["scenario"])
+    robots = _section(RobotsSection, data.get("robots", {}), "robots", CHECKS["robots"])
+    safety = _section(SafetySection, data.get("safety", {}), "safety", CHECKS["safety"])
     raw_f = data.get("formations", [])
     if not isinstance(raw_f, list) or not raw_f:
         raise ConfigError("formations: expected at least one [[formations]] entry")
-    conv_f = {
-        "start": lambda v, w: _vector(v, 2, w),
-        "goal": lambda v, w: _vector(v, 2, w),
-        "shape": _string,
-        "offsets": _offsets,
-        "scale": _positive,
-        "heading": _number,
-        "name": _string,
-    }
-    formations = tuple(_section(FormationSpec, f, f"formations[{i}]", conv_f) for i, f in enumerate(raw_f))
+    formations = tuple(
+        _section(FormationSpec, f, f"formations[{i}]", CHECKS["formations"]) for i, f in enumerate(raw_f)
+    )
     raw_o = data.get("obstacles", [])
     if not isinstance(raw_o, list):
         raise ConfigError("obstacles: expected a list of [[obstacles]] entries")
-    conv_o = {"center": lambda v, w: _vector(v, 2, w), "radius": _positive}
-    obstacles = tuple(_section(ObstacleSpec, o, f"obstacles[{i}]", conv_o) for i, o in enumerate(raw_o))
+    obstacles = tuple(_section(ObstacleSpec, o, f"obstacles[{i}]", CHECKS["obstacles"]) for i, o in enumerate(raw_o))
     cfg = ScenarioConfig(scen, robots, safety, formations, obstacles)
     validate_scenario(cfg)
     return cfg
@@ -254,66 +255,145 @@ def parse_scenario(data: Mapping[str, Any], source: str = "scenario") -> Scenari
 def validate_scenario(cfg: ScenarioConfig) -> None:
     """Check the geometric consistency of a scenario.
 
-    Refuses: an empty or inverted workspace, a shape that is both or neither given, a template
-    tighter than d_min, a start or goal outside the workspace, a robot starting within
-    ``r_l + d_safe`` of an obstacle, two formations whose start centroids are closer than
-    d_group or whose robots are closer than d_min, and two goals closer than d_group (the
-    separation constraint would make success impossible).
+    Refuses a shape that is both or neither given, then everything `validate_layout` refuses:
+    an empty or inverted workspace, a template tighter than d_min, a start or goal outside the
+    workspace, a robot starting within ``r_l + d_safe`` of an obstacle, two formations whose
+    start centroids are closer than d_group or whose robots are closer than d_min, and two goals
+    closer than d_group (the separation constraint would make success impossible).
     """
-    s = cfg.scenario
-    xmin, xmax, ymin, ymax = s.workspace
-    if not (xmin < xmax and ymin < ymax):
-        raise ConfigError(f"scenario.workspace: need xmin < xmax and ymin < ymax, got {list(s.workspace)}")
-    d_min = cfg.safety.d_min
-
-    def inside(p: Sequence[float]) -> bool:
-        return xmin <= p[0] <= xmax and ymin <= p[1] <= ymax
-
+    templates = []
     for m, f in enumerate(cfg.formations):
         where = f"formations[{m}]"
         if (f.shape is None) == (f.offsets is None):
             raise ConfigError(f"{where}: give exactly one of 'shape' or 'offsets'")
         try:
-            offs = f.template()
+            templates.append(f.template())
         except ConfigError as exc:
             raise ConfigError(f"{where}.{'shape' if f.shape is not None else 'offsets'}: {exc}") from None
-        validate_template(offs, d_min, name=f"{where} ({f.label(m)})")
-        if not inside(f.goal):
-            raise ConfigError(f"{where}.goal: {list(f.goal)} is outside the workspace {list(s.workspace)}")
-        if not inside(f.start):
-            raise ConfigError(f"{where}.start: {list(f.start)} is outside the workspace {list(s.workspace)}")
-    poses = cfg.start_poses()
-    fs = cfg.formation_set()
-    for k, o in enumerate(cfg.obstacles):
-        d = np.linalg.norm(poses[:, :2] - np.asarray(o.center), axis=1) - o.radius
-        i = int(np.argmin(d))
-        if d[i] < cfg.safety.d_safe:
-            m = int(fs.group[i])
-            slot = i - int(np.flatnonzero(fs.group == m)[0])
-            raise ConfigError(
-                f"formations[{m}].start: robot {slot} of '{fs.names[m]}' (robot {i}) starts {d[i]:.3f} m from the "
-                f"edge of obstacles[{k}], inside its margin d_safe = {cfg.safety.d_safe} m"
-            )
-    for a in range(len(cfg.formations)):
-        for b in range(a + 1, len(cfg.formations)):
-            fa, fb = cfg.formations[a], cfg.formations[b]
-            dc = math.dist(fa.start, fb.start)
-            if dc < cfg.safety.d_group:
+    sf = cfg.safety
+    validate_layout(
+        templates,
+        np.array([f.goal for f in cfg.formations], dtype=float).reshape(-1, 2),
+        np.array([(*o.center, o.radius) for o in cfg.obstacles], dtype=float).reshape(-1, 3),
+        cfg.scenario.workspace,
+        d_min=sf.d_min,
+        d_safe=sf.d_safe,
+        d_group=sf.d_group,
+        start=cfg.start_poses() if templates else None,
+        centroids=np.array([f.start for f in cfg.formations], dtype=float).reshape(-1, 2),
+        labels=[f.label(m) for m, f in enumerate(cfg.formations)],
+    )
+
+
+#: How `validate_layout` names the fields of a TOML scenario: ``{m}`` formation, ``{k}``
+#: obstacle, ``{label}`` the formation's name, ``{rows}`` its robots' rows ``i0:i1``.
+TOML_FIELDS: dict[str, str] = {
+    "workspace": "scenario.workspace",
+    "formation": "formations[{m}]",
+    "template": "formations[{m}] ({label})",
+    "goal": "formations[{m}].goal",
+    "start": "formations[{m}].start",
+    "obstacle": "obstacles[{k}]",
+}
+
+
+def validate_layout(
+    templates: Sequence[np.ndarray],
+    goals: np.ndarray,
+    obstacles: np.ndarray,
+    workspace: Sequence[float],
+    *,
+    d_min: float,
+    d_safe: float,
+    d_group: float,
+    start: np.ndarray | None = None,
+    centroids: np.ndarray | None = None,
+    labels: Sequence[str] | None = None,
+    names: Mapping[str, str] = TOML_FIELDS,
+) -> None:
+    """Check the geometry of one environment given as arrays (metres).
+
+    Parameters
+    ----------
+    templates : sequence of ndarray, each (n_m, 2)
+        The centred template of every formation, robots ordered formation by formation.
+    goals : ndarray, shape (M, 2)
+    obstacles : ndarray, shape (L, 3)
+        ``[x, y, r]``.
+    workspace : sequence of 4 floats
+        ``[xmin, xmax, ymin, ymax]``.
+    d_min, d_safe, d_group : float
+        The safety distances.
+    start : ndarray, shape (N, 3), optional
+        Start poses; without them the start checks (obstacle margin, overlap) are skipped.
+    centroids : ndarray, shape (M, 2), optional
+        Start centroids (default: the mean of each formation's rows of ``start``).
+    labels : sequence of str, optional
+        Formation names used in messages (default ``formation{m}``).
+    names : mapping of str to str
+        Format strings naming the fields in messages (keys as `TOML_FIELDS`).
+
+    Raises
+    ------
+    ConfigError
+        At the first failed check, naming the field through ``names``.
+    """
+    ws = [float(v) for v in workspace]
+    xmin, xmax, ymin, ymax = ws
+    if not (xmin < xmax and ymin < ymax):
+        raise ConfigError(f"{names['workspace']}: need xmin < xmax and ymin < ymax, got {ws}")
+    sizes = [len(t) for t in templates]
+    edges = np.cumsum([0, *sizes])
+    group = np.repeat(np.arange(len(sizes)), sizes)
+    labels = list(labels) if labels is not None else [f"formation{m}" for m in range(len(sizes))]
+    if start is not None and centroids is None:
+        centroids = np.array([start[edges[m] : edges[m + 1], :2].mean(axis=0) for m in range(len(sizes))])
+
+    def name(kind: str, i: int) -> str:
+        if kind == "obstacle":
+            return names[kind].format(k=i)
+        return names[kind].format(m=i, label=labels[i], rows=f"{edges[i]}:{edges[i + 1]}")
+
+    def inside(p: Sequence[float]) -> bool:
+        return xmin <= p[0] <= xmax and ymin <= p[1] <= ymax
+
+    for m, offs in enumerate(templates):
+        validate_template(offs, d_min, name=name("template", m))
+        if not inside(goals[m]):
+            raise ConfigError(f"{name('goal', m)}: {goals[m].tolist()} is outside the workspace {ws}")
+        if centroids is not None and not inside(centroids[m]):
+            raise ConfigError(f"{name('start', m)}: centroid {centroids[m].tolist()} is outside the workspace {ws}")
+    if start is not None:
+        for k, o in enumerate(obstacles):
+            d = np.linalg.norm(start[:, :2] - o[:2], axis=1) - o[2]
+            i = int(np.argmin(d))
+            if d[i] < d_safe:
+                m = int(group[i])
                 raise ConfigError(
-                    f"formations[{b}].start: centroid {dc:.3f} m from formations[{a}].start, closer than "
-                    f"d_group = {cfg.safety.d_group} m (formations overlap)"
+                    f"{name('start', m)}: robot {i - edges[m]} of '{labels[m]}' (robot {i}) starts {d[i]:.3f} m from "
+                    f"the edge of {name('obstacle', k)}, inside its margin d_safe = {d_safe} m"
                 )
-            dg = math.dist(fa.goal, fb.goal)
-            if dg < cfg.safety.d_group:
+    for a in range(len(sizes)):
+        for b in range(a + 1, len(sizes)):
+            dc = math.dist(centroids[a], centroids[b]) if centroids is not None else math.inf
+            if dc < d_group:
                 raise ConfigError(
-                    f"formations[{b}].goal: {dg:.3f} m from formations[{a}].goal, closer than d_group = "
-                    f"{cfg.safety.d_group} m, so both cannot be reached"
+                    f"{name('start', b)}: centroid {dc:.3f} m from {name('start', a)}, closer than "
+                    f"d_group = {d_group} m (formations overlap)"
                 )
-    d = np.linalg.norm(poses[:, None, :2] - poses[None, :, :2], axis=-1)
-    d[fs.group[:, None] == fs.group[None, :]] = np.inf
+            dg = math.dist(goals[a], goals[b])
+            if dg < d_group:
+                raise ConfigError(
+                    f"{name('goal', b)}: {dg:.3f} m from {name('goal', a)}, closer than d_group = "
+                    f"{d_group} m, so both cannot be reached"
+                )
+    if start is None:
+        return
+    d = np.linalg.norm(start[:, None, :2] - start[None, :, :2], axis=-1)
+    d[group[:, None] == group[None, :]] = np.inf
     if np.isfinite(d).any() and d.min() < d_min:
         i, j = np.unravel_index(np.argmin(d), d.shape)
-        raise ConfigError(f"formations[{fs.group[j]}].start: robot {j} overlaps robot {i} of formations[{fs.group[i]}]")
+        raise ConfigError(f"{name('start', group[j])}: robot {j} overlaps robot {i} of {name('formation', group[i])}")
 
 
 def load_scenario(source: str | Path) -> ScenarioConfig:
@@ -324,6 +404,8 @@ def load_scenario(source: str | Path) -> ScenarioConfig:
     ConfigError
         For a missing file, invalid TOML, or any invalid field (named in the message).
     """
+    from formctl.generators import PRESETS, random_scenario  # the presets build on this module
+
     text = str(source)
     if text in PRESETS:
         return PRESETS[text]()
@@ -366,247 +448,3 @@ def scenario_to_toml(cfg: ScenarioConfig) -> str:
     for o in cfg.obstacles:
         lines += ["[[obstacles]]", f"center = {val(o.center)}", f"radius = {val(o.radius)}", ""]
     return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------- presets
-
-
-def paper_scenario() -> ScenarioConfig:
-    """The built-in ``paper`` preset (Table I).
-
-    12 robots in a triangle (3), a square (4) and an X (5) in [-10, 10]^2 with three obstacles.
-    The paper gives no coordinates; ours make the triangle's and the square's paths cross in
-    the middle, between obstacles, while the X crosses both from the right.
-    """
-    return ScenarioConfig(
-        scenario=ScenarioSection(name="paper"),
-        formations=(
-            FormationSpec(start=(-7.5, -6.5), goal=(6.5, 6.0), shape="triangle"),
-            FormationSpec(start=(-7.5, 6.5), goal=(6.5, -6.0), shape="square"),
-            FormationSpec(start=(7.5, 0.5), goal=(-7.0, -1.0), shape="x"),
-        ),
-        obstacles=(
-            ObstacleSpec(center=(-2.5, 2.5), radius=1.0),
-            ObstacleSpec(center=(2.5, -2.0), radius=1.2),
-            ObstacleSpec(center=(1.5, 4.0), radius=0.8),
-        ),
-    )
-
-
-def random_scenario(
-    seed: int | np.random.Generator,
-    *,
-    shapes: Sequence[str] = ("triangle", "square", "x"),
-    n_obstacles: int = 3,
-    base: ScenarioConfig | None = None,
-    min_travel: float = 8.0,
-    max_tries: int = 10_000,
-) -> ScenarioConfig:
-    """A seeded random scenario that is valid by construction.
-
-    Obstacles (radius 0.6-1.4 m) lie in the middle of the workspace; starts and goals are drawn
-    so that every formation fits clear of the obstacles (with 0.3 m to spare beyond d_safe) and
-    of the other formations (0.5 m beyond d_group), and each start is at least ``min_travel``
-    metres from its goal. The same seed gives the same scenario.
-
-    Parameters
-    ----------
-    seed : int or numpy Generator
-    shapes : sequence of str
-        One formation per entry.
-    n_obstacles : int
-    base : ScenarioConfig, optional
-        Supplies the scenario, robots and safety sections (default: the paper's values).
-    min_travel : float
-        Minimum start-to-goal distance, metres.
-    max_tries : int
-        Rejection-sampling budget before a `ConfigError` is raised.
-    """
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    base = base or ScenarioConfig()
-    xmin, xmax, ymin, ymax = base.scenario.workspace
-    safety = base.safety
-    radii = [float(np.linalg.norm(template(s), axis=1).max()) for s in shapes]
-    margin_edge = max(radii) + 0.5
-    for _ in range(max_tries):
-        obstacles = []
-        for _k in range(n_obstacles):
-            for _t in range(100):
-                c = rng.uniform([xmin * 0.6, ymin * 0.6], [xmax * 0.6, ymax * 0.6])
-                r = float(rng.uniform(0.6, 1.4))
-                if all(math.dist(c, o.center) > r + o.radius + 1.0 for o in obstacles):
-                    obstacles.append(ObstacleSpec(center=(float(c[0]), float(c[1])), radius=r))
-                    break
-        if len(obstacles) < n_obstacles:
-            continue
-
-        def clear(p: np.ndarray, rad: float, obstacles: list[ObstacleSpec] = obstacles) -> bool:
-            return all(
-                math.dist(p, o.center) > o.radius + rad + safety.d_safe + safety.d_min + 0.3 for o in obstacles
-            )
-
-        lo = np.array([xmin + margin_edge, ymin + margin_edge])
-        hi = np.array([xmax - margin_edge, ymax - margin_edge])
-        specs: list[FormationSpec] = []
-        ok = True
-        for shape, rad in zip(shapes, radii):
-            for _t in range(200):
-                start = rng.uniform(lo, hi)
-                goal = rng.uniform(lo, hi)
-                if np.linalg.norm(goal - start) < min_travel or not (clear(start, rad) and clear(goal, rad)):
-                    continue
-                sep = safety.d_group + 0.5
-                if any(math.dist(start, f.start) < sep or math.dist(goal, f.goal) < sep for f in specs):
-                    continue
-                specs.append(
-                    FormationSpec(
-                        start=(float(start[0]), float(start[1])), goal=(float(goal[0]), float(goal[1])), shape=shape
-                    )
-                )
-                break
-            else:
-                ok = False
-                break
-        if not ok:
-            continue
-        name = f"random-{seed}" if isinstance(seed, int) else "random"
-        cfg = replace(base, scenario=replace(base.scenario, name=name), formations=tuple(specs), obstacles=tuple(obstacles))
-        try:
-            validate_scenario(cfg)
-        except ConfigError:
-            continue
-        return cfg
-    raise ConfigError(f"random_scenario: no valid scenario found in {max_tries} tries; loosen the workspace or counts")
-
-
-PRESETS: dict[str, Any] = {"paper": paper_scenario, "random": lambda: random_scenario(0)}
-
-
-# --------------------------------------------------------------------------- compiled world
-
-
-@dataclass(frozen=True)
-class World:
-    """The parameters and geometry of B environments that share one formation set.
-
-    Every pipeline stage reads its inputs from here. Geometry that differs between
-    environments carries the batch axis; parameters are scalars shared by all.
-
-    Attributes
-    ----------
-    formations : FormationSet
-        N robots in M formations.
-    goals : ndarray, shape (B, M, 2)
-        Goal of every formation centroid, metres.
-    obstacles : ndarray, shape (B, L, 3)
-        ``[x, y, r]`` of every circular obstacle, metres.
-    start : ndarray, shape (B, N, 3)
-        Start poses.
-    workspace : ndarray, shape (4,)
-        ``[xmin, xmax, ymin, ymax]``, metres.
-    dt, horizon, goal_radius, v_max, omega_max, robot_radius, d_min, d_safe, d_group
-        As in the scenario sections (s, steps, m, m/s, rad/s, m, m, m, m).
-    names : tuple of str
-        Scenario name of every environment.
-    """
-
-    formations: FormationSet
-    goals: np.ndarray
-    obstacles: np.ndarray
-    start: np.ndarray
-    workspace: np.ndarray
-    dt: float
-    horizon: int
-    goal_radius: float
-    v_max: float
-    omega_max: float
-    robot_radius: float
-    d_min: float
-    d_safe: float
-    d_group: float
-    names: tuple[str, ...] = ()
-
-    @property
-    def batch(self) -> int:
-        """Number of environments B."""
-        return self.goals.shape[0]
-
-    @property
-    def n_robots(self) -> int:
-        """Number of robots N."""
-        return self.formations.n_robots
-
-    @property
-    def group(self) -> np.ndarray:
-        """Formation index of every robot, ``(N,)``."""
-        return self.formations.group
-
-    @property
-    def bounds(self) -> np.ndarray:
-        """``[v_max, omega_max]``."""
-        return np.array([self.v_max, self.omega_max])
-
-    def with_goal_radius(self, goal_radius: float) -> World:
-        """A copy with another goal radius (for the training curriculum)."""
-        return replace(self, goal_radius=float(goal_radius))
-
-    def take(self, index: np.ndarray | Sequence[int] | slice) -> World:
-        """The sub-batch of environments ``index``."""
-        idx = np.arange(self.batch)[index]
-        names = tuple(self.names[i] for i in idx) if self.names else ()
-        return replace(
-            self, goals=self.goals[idx], obstacles=self.obstacles[idx], start=self.start[idx], names=names
-        )
-
-
-def build_world(configs: ScenarioConfig | Sequence[ScenarioConfig]) -> World:
-    """Compile one or several scenarios into a batched `World`.
-
-    All scenarios must share formations (shapes, scales, order), obstacle count and the
-    robots/safety/scenario parameters other than the name; goals, starts and obstacle
-    positions may differ.
-
-    Raises
-    ------
-    ConfigError
-        If the scenarios cannot share a batch (the message names the field that differs).
-    """
-    cfgs = [configs] if isinstance(configs, ScenarioConfig) else list(configs)
-    if not cfgs:
-        raise ConfigError("build_world: need at least one scenario")
-    ref = cfgs[0]
-    fs = ref.formation_set()
-    for i, c in enumerate(cfgs[1:], start=1):
-        for sec in ("robots", "safety"):
-            if getattr(c, sec) != getattr(ref, sec):
-                raise ConfigError(f"scenario {i}: [{sec}] differs from scenario 0; batch only compatible scenarios")
-        if replace(c.scenario, name="") != replace(ref.scenario, name=""):
-            raise ConfigError(f"scenario {i}: [scenario] parameters differ from scenario 0")
-        if len(c.obstacles) != len(ref.obstacles):
-            raise ConfigError(f"scenario {i}: {len(c.obstacles)} obstacles, scenario 0 has {len(ref.obstacles)}")
-        other = c.formation_set()
-        if other.offsets.shape != fs.offsets.shape or not np.allclose(other.offsets, fs.offsets):
-            raise ConfigError(f"scenario {i}: formations differ from scenario 0")
-    goals = np.array([[f.goal for f in c.formations] for c in cfgs], dtype=float)
-    obstacles = np.array([[(*o.center, o.radius) for o in c.obstacles] for c in cfgs], dtype=float).reshape(
-        len(cfgs), len(ref.obstacles), 3
-    )
-    start = np.stack([c.start_poses() for c in cfgs])
-    s, r, sf = ref.scenario, ref.robots, ref.safety
-    return World(
-        formations=fs,
-        goals=goals,
-        obstacles=obstacles,
-        start=start,
-        workspace=np.asarray(s.workspace, dtype=float),
-        dt=s.dt,
-        horizon=s.horizon,
-        goal_radius=s.goal_radius,
-        v_max=r.v_max,
-        omega_max=r.omega_max,
-        robot_radius=r.radius,
-        d_min=sf.d_min,
-        d_safe=sf.d_safe,
-        d_group=sf.d_group,
-        names=tuple(c.scenario.name for c in cfgs),
-    )

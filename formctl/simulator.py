@@ -26,7 +26,7 @@ from formctl.metrics import (
     step_reward,
 )
 from formctl.pipeline import Pipeline
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["Rollout", "simulate", "make_rngs"]
 

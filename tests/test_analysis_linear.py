@@ -23,8 +23,9 @@ from formctl.formations import template
 from formctl.guidance.potential_field import PotentialFieldGains, PotentialFieldGuidance
 from formctl.kabsch import KabschProjection
 from formctl.pipeline import Pipeline
-from formctl.scenario import FormationSpec, ScenarioConfig, build_world
+from formctl.scenario import FormationSpec, ScenarioConfig
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 DT = 0.2
 

@@ -13,10 +13,11 @@ from formctl.analysis.perturbation import check_eq9, check_rollout, deviation_sw
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.correctors import RandomResidual
 from formctl.errors import ConfigError
+from formctl.generators import random_scenario
 from formctl.pipeline import Pipeline
 from formctl.safety.gate import ResidualGate
-from formctl.scenario import build_world, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 
 @pytest.fixture(scope="module")

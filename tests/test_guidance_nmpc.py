@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 
+from formctl.generators import paper_scenario
 from formctl.guidance.nmpc import BodyNmpc, NmpcGains, NmpcGuidance, points_along
 from formctl.kabsch import centroids
 from formctl.pipeline import Guidance, Pipeline
 from formctl.registry import resolve
-from formctl.scenario import build_world, paper_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 H = NmpcGains().horizon
 REF = np.column_stack([0.3 * np.arange(1, H + 1), np.zeros(H)])  # runs at 1.5 m/s, through x = 2

@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.dynamics import unicycle_step
+from formctl.generators import paper_scenario, random_scenario
 from formctl.guidance.virtual_structure import (
     VirtualStructureGuidance,
     _segment_clear,
@@ -17,8 +18,8 @@ from formctl.guidance.virtual_structure import (
 from formctl.kabsch import centroids, kabsch_align
 from formctl.pipeline import Guidance, Pipeline
 from formctl.registry import resolve
-from formctl.scenario import build_world, paper_scenario, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 
 def test_protocol_and_registry():

@@ -7,6 +7,7 @@ from pettingzoo.test import parallel_api_test
 
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import ConfigError
+from formctl.generators import random_scenario
 from formctl.rl.env import (
     ENV_ID,
     EnvConfig,
@@ -16,8 +17,8 @@ from formctl.rl.env import (
     scale_action,
 )
 from formctl.rl.mismatch import Mismatch, MismatchPlant, parse_mismatch
-from formctl.scenario import build_world, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 
 def test_gymnasium_check_env_passes():

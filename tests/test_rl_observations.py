@@ -7,8 +7,10 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
+from formctl.generators import paper_scenario, random_scenario
 from formctl.rl.observations import FAR, FIELDS, OBS_DIM, local_observations, observation_bounds
-from formctl.scenario import ObstacleSpec, build_world, paper_scenario, random_scenario
+from formctl.scenario import ObstacleSpec
+from formctl.world import build_world
 
 
 def _rot(a):
@@ -100,7 +102,8 @@ def test_observation_module_runs_without_torch():
         "import sys; sys.modules['torch'] = None; sys.modules['gymnasium'] = None\n"
         "from formctl.rl.observations import local_observations\n"
         "from formctl.rl.mismatch import MismatchPlant\n"
-        "from formctl.scenario import build_world, paper_scenario\n"
+        "from formctl.generators import paper_scenario\n"
+        "from formctl.world import build_world\n"
         "w = build_world(paper_scenario()); print(local_observations(w.start, w).shape)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

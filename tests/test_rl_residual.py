@@ -8,6 +8,7 @@ import torch
 
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import CheckpointError
+from formctl.generators import random_scenario
 from formctl.rl.residual import (
     ResidualPolicy,
     load_corrector,
@@ -18,8 +19,8 @@ from formctl.rl.residual import (
     shipped_path,
 )
 from formctl.rl.td3 import Actor
-from formctl.scenario import build_world, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 
 def _policy(scale=1.0, seed=0):

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from formctl.dynamics import unicycle_step
 from formctl.errors import ConfigError
 from formctl.formations import FormationSet
+from formctl.generators import paper_scenario, random_scenario
 from formctl.safety.barriers import (
     BarrierParams,
     barrier_values,
@@ -18,7 +19,7 @@ from formctl.safety.barriers import (
     pair_barrier,
     workspace_barrier,
 )
-from formctl.scenario import build_world, paper_scenario, random_scenario
+from formctl.world import build_world
 
 PARAMS = BarrierParams()
 

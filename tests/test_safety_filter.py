@@ -8,12 +8,13 @@ from hypothesis import strategies as st
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.dynamics import unicycle_step
 from formctl.errors import ConfigError, SolverNotFoundError, StateError
+from formctl.generators import paper_scenario, random_scenario
 from formctl.pipeline import FilterResult, Pipeline, SafetyFilter
 from formctl.safety.barriers import BarrierParams, barrier_values, central_rows
 from formctl.safety.cbf_qp import make_central_filter, make_decentral_filter, row_violation
 from formctl.safety.solvers import DEFAULT_SOLVER, installed_solvers
-from formctl.scenario import build_world, paper_scenario, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 PARAMS = BarrierParams()
 SOLVERS = installed_solvers()

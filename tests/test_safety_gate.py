@@ -6,15 +6,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from formctl.errors import ConfigError
+from formctl.generators import paper_scenario
 from formctl.pipeline import Gate
 from formctl.safety.gate import ConstantGate, ResidualGate, compose_residual
-from formctl.scenario import (
-    FormationSpec,
-    ObstacleSpec,
-    ScenarioConfig,
-    build_world,
-    paper_scenario,
-)
+from formctl.scenario import FormationSpec, ObstacleSpec, ScenarioConfig
+from formctl.world import build_world
 
 
 def _one_robot_world(robot_xy, goal_xy, obstacle=None):

@@ -7,11 +7,12 @@ from hypothesis import strategies as st
 
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import ConfigError
+from formctl.generators import paper_scenario, random_scenario
 from formctl.kabsch import KabschProjection, centroids, formation_error, kabsch_align
 from formctl.pipeline import ControlTerm, Projection
 from formctl.safety.barriers import BarrierParams, barrier_values
 from formctl.safety.projection import KabschControlTerm, SafeKabschProjection, make_control_projection
-from formctl.scenario import build_world, paper_scenario, random_scenario
+from formctl.world import build_world
 
 PARAMS = BarrierParams()
 WORLD = build_world([paper_scenario(), random_scenario(5), random_scenario(9)])

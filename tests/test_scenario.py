@@ -8,8 +8,10 @@ from hypothesis import strategies as st
 
 from formctl.errors import ConfigError
 from formctl.formations import min_pairwise_distance, template, validate_template
+from formctl.generators import paper_scenario, random_scenario
 from formctl.metrics import obstacle_distances
-from formctl.scenario import build_world, load_scenario, paper_scenario, random_scenario, scenario_to_toml
+from formctl.scenario import load_scenario, scenario_to_toml
+from formctl.world import build_world
 
 BASE = """
 [scenario]

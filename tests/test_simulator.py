@@ -5,14 +5,15 @@ from formctl.builder import PipelineSpec, build_pipeline
 from formctl.correctors import RandomResidual
 from formctl.dynamics import GaussianDisturbance, unicycle_step
 from formctl.errors import StateError
+from formctl.generators import paper_scenario, random_scenario
 from formctl.guidance import PotentialFieldGuidance
 from formctl.io import episode_world, load_episode, save_episode
 from formctl.kabsch import KabschProjection
 from formctl.metrics import episode_metrics
 from formctl.pipeline import Pipeline, UnicyclePlant
 from formctl.safety.gate import ResidualGate
-from formctl.scenario import build_world, paper_scenario, random_scenario
 from formctl.simulator import make_rngs, simulate
+from formctl.world import build_world
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,7 @@ import numpy as np
 
 from formctl.errors import ConfigError
 from formctl.guidance.potential_field import PotentialFieldGains
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = [
     "LinearModel",

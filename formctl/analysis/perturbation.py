@@ -24,8 +24,8 @@ from formctl.errors import ConfigError
 from formctl.metrics import goal_distances
 from formctl.pipeline import Pipeline
 from formctl.safety.gate import ConstantGate, ResidualGate
-from formctl.scenario import World
 from formctl.simulator import Rollout, simulate
+from formctl.world import World
 
 __all__ = [
     "Eq9Check",

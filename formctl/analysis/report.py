@@ -165,8 +165,9 @@ def _paper_tables(rows: list[Row]) -> dict[str, str]:
 def _sweep_section(out: Path, settings: ReproduceSettings, spec: PipelineSpec) -> dict[str, Any]:
     """Eq. (9) on the full pipeline and the deviation sweep with and without the gate; saved as JSON."""
     from formctl.analysis.perturbation import check_rollout, deviation_sweep
-    from formctl.scenario import build_world, random_scenario
+    from formctl.generators import random_scenario
     from formctl.simulator import simulate
+    from formctl.world import build_world
 
     world = build_world([random_scenario(20_000 + i) for i in range(settings.sweep_episodes)])
     res: dict[str, Any] = {"eq9": {}, "sweep": {}, "gains": {}, "typical_gain": {}, "outside": {}}
@@ -217,7 +218,8 @@ def _linear_section(out: Path, settings: ReproduceSettings) -> dict[str, Any]:
     # Every registered guidance law, linearised numerically through the real code (square, free space).
     from formctl.analysis.linear import model_summary, pipeline_model
     from formctl.registry import names
-    from formctl.scenario import ScenarioConfig, build_world
+    from formctl.scenario import ScenarioConfig
+    from formctl.world import build_world
 
     world = build_world(ScenarioConfig(formations=(FormationSpec(start=(-5.0, 0.0), goal=(5.0, 0.0), shape="square",
                                                                  heading=0.0),)))
@@ -309,8 +311,8 @@ def reproduce(
         plot_trajectories,
     )
     from formctl.commands.common import evaluate
+    from formctl.generators import paper_scenario
     from formctl.io import load_episode
-    from formctl.scenario import paper_scenario
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

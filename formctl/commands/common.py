@@ -13,10 +13,12 @@ from tqdm import tqdm
 
 from formctl.builder import FILTER_MODES, PROJECTION_MODES, PipelineSpec
 from formctl.errors import ConfigError
+from formctl.generators import random_scenario
 from formctl.io import read_metrics, save_episode, write_metrics
 from formctl.pipeline import Pipeline
-from formctl.scenario import ScenarioConfig, build_world, load_scenario, random_scenario
+from formctl.scenario import ScenarioConfig, load_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 __all__ = [
     "add_pipeline_args",

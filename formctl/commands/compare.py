@@ -22,10 +22,11 @@ import numpy as np
 from formctl.builder import build_pipeline
 from formctl.commands.common import add_episode_args, add_pipeline_args, evaluate, scenario_configs, spec_from_args
 from formctl.errors import ConfigError
+from formctl.generators import paper_scenario
 from formctl.io import atomic_write_text
 from formctl.pipeline import FilterResult, Guidance, SafetyFilter
 from formctl.registry import GUIDANCE
-from formctl.scenario import World, paper_scenario
+from formctl.world import World
 
 __all__ = ["add_parser", "main", "TimedGuidance", "TimedFilter", "COLUMNS", "compare"]
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.commands.common import evaluate, format_table
+from formctl.generators import paper_scenario
 from formctl.io import load_episode
-from formctl.scenario import paper_scenario
 
 #: The demo's pipeline: the safe default of the library.
 DEMO_DEFAULTS = {"guidance": "paper", "filter": "central", "projection": "safe-state"}

@@ -44,7 +44,7 @@ from formctl.guidance.virtual_structure import (
     track_slots,
 )
 from formctl.kabsch import kabsch_align
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["NmpcGains", "NmpcState", "NmpcGuidance", "BodyNmpc", "points_along"]
 

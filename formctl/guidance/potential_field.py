@@ -18,7 +18,7 @@ import numpy as np
 from formctl._kernels import obstacle_repulsion, separation_velocity
 from formctl.dynamics import THETA, wrap_angle
 from formctl.kabsch import centroids
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["PotentialFieldGains", "PotentialFieldGuidance", "desired_velocity_to_unicycle"]
 

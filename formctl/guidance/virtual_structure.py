@@ -31,7 +31,7 @@ from scipy.sparse.csgraph import shortest_path
 from formctl.dynamics import THETA, wrap_angle
 from formctl.guidance.design import TrackingDesign
 from formctl.kabsch import KabschFit, kabsch_align
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = [
     "VirtualStructureGains",

@@ -28,6 +28,7 @@ from gymnasium import spaces
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.dynamics import GaussianDisturbance, check_finite, clip_controls
 from formctl.errors import ConfigError, StateError
+from formctl.generators import random_scenario
 from formctl.kabsch import formation_error
 from formctl.metrics import (
     RewardWeights,
@@ -41,7 +42,8 @@ from formctl.pipeline import Pipeline
 from formctl.rl.mismatch import Mismatch, MismatchPlant
 from formctl.rl.observations import local_observations, observation_bounds
 from formctl.safety.gate import ConstantGate, ResidualGate
-from formctl.scenario import ScenarioConfig, World, build_world, random_scenario
+from formctl.scenario import ScenarioConfig
+from formctl.world import World, build_world
 
 __all__ = [
     "EnvConfig",

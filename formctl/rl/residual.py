@@ -26,7 +26,7 @@ from formctl.io import atomic_write
 from formctl.rl.env import scale_action
 from formctl.rl.observations import OBS_DIM, local_observations
 from formctl.rl.td3 import Actor
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = [
     "ResidualPolicy",

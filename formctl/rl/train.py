@@ -32,13 +32,14 @@ import numpy as np
 import torch
 
 from formctl.errors import CheckpointError, ConfigError
+from formctl.generators import random_scenario
 from formctl.io import atomic_write, atomic_write_text
 from formctl.rl.env import EnvConfig, FormationVecEnv, make_pipeline
 from formctl.rl.observations import OBS_DIM
 from formctl.rl.residual import CHECKPOINT_FORMAT, FORMAT_VERSION, ResidualPolicy, load_checkpoint_file, save_policy
 from formctl.rl.td3 import Agent, AlgoConfig, GaussianNoise, OUNoise, ReplayBuffer, update
-from formctl.scenario import build_world, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 __all__ = ["TrainConfig", "train", "evaluate_policy", "training_scenario_seed", "plot_learning_curve", "goal_radius_at"]
 

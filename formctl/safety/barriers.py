@@ -35,7 +35,7 @@ from formctl.dynamics import THETA, X, Y
 from formctl.errors import ConfigError
 from formctl.formations import FormationSet
 from formctl.kabsch import centroids
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = [
     "BarrierParams",

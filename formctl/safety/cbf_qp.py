@@ -46,7 +46,7 @@ from formctl.safety.barriers import (
     decentral_rows,
 )
 from formctl.safety.solvers import PERSISTENT, PersistentOsqp, check_solver, solve_qp
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = [
     "CentralCbfFilter",

@@ -14,7 +14,7 @@ import numpy as np
 
 from formctl.errors import ConfigError
 from formctl.kabsch import centroids
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["ResidualGate", "ConstantGate", "compose_residual"]
 

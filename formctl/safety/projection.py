@@ -28,7 +28,7 @@ from formctl.dynamics import OMEGA, THETA, V
 from formctl.errors import ConfigError
 from formctl.kabsch import kabsch_align, validate_alpha
 from formctl.safety.barriers import BarrierParams, group_barrier, obstacle_barrier, pair_barrier, workspace_barrier
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["SafeKabschProjection", "KabschControlTerm", "make_control_projection", "safe_step_fraction"]
 

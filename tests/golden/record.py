@@ -32,7 +32,8 @@ def machine_signature() -> str:
 
 
 def _world():
-    from formctl.scenario import build_world, paper_scenario, random_scenario
+    from formctl.generators import paper_scenario, random_scenario
+    from formctl.world import build_world
 
     return build_world([paper_scenario(), random_scenario(11), random_scenario(12)])
 
@@ -76,8 +77,8 @@ def run_simulate(name: str) -> dict[str, np.ndarray]:
 
 def run_env() -> dict[str, np.ndarray]:
     """A `FormationVecEnv` (paper guidance, noise, central filter) under fixed random actions."""
+    from formctl.generators import random_scenario
     from formctl.rl.env import EnvConfig, FormationVecEnv
-    from formctl.scenario import random_scenario
 
     env = FormationVecEnv(EnvConfig(noise=True, filter="central", projection="safe-state"),
                           [random_scenario(21), random_scenario(22)], [1, 2])
@@ -95,7 +96,8 @@ def run_jacobians() -> dict[str, np.ndarray]:
     """`pipeline_step_jacobians` of the paper law and of the virtual structure under the central filter."""
     from formctl.analysis.linear import pipeline_step_jacobians
     from formctl.builder import PipelineSpec, build_pipeline
-    from formctl.scenario import build_world, paper_scenario
+    from formctl.generators import paper_scenario
+    from formctl.world import build_world
 
     world = build_world(paper_scenario())
     out = {}
