@@ -13,7 +13,8 @@ MODULES = sorted(m.name for m in pkgutil.walk_packages(formctl.__path__, "formct
 #: Modules whose public functions must document every parameter by name.
 STRICT = ("formctl.dynamics", "formctl.kabsch", "formctl.formations", "formctl.metrics", "formctl.io",
           "formctl.simulator", "formctl._kernels", "formctl.safety.barriers", "formctl.safety.cbf_qp",
-          "formctl.safety.projection", "formctl.safety.solvers", "formctl.safety.gate")
+          "formctl.safety.projection", "formctl.safety.solvers", "formctl.safety.gate", "formctl.world",
+          "formctl.evaluation")
 #: Modules whose public classes' public methods must document every parameter too.
 STRICT_METHODS = tuple(f"formctl.analysis.{m}" for m in ("perturbation", "linear", "tables", "ablation", "plots", "report"))
 

@@ -3,7 +3,7 @@
 Each configuration is a `PipelineSpec` derived from one base spec. A configuration whose
 stage is not available (not built yet, or an optional dependency missing) is kept as a
 skipped row with the reason, so tables gain rows as stages land. Episodes are run through
-`formctl.commands.common.evaluate` into ``out/<configuration>/<condition>/seed_<s>/`` and a
+`formctl.evaluation.evaluate` into ``out/<configuration>/<condition>/seed_<s>/`` and a
 finished folder with the same settings is reused, so an interrupted study resumes.
 """
 
@@ -19,6 +19,7 @@ from typing import Any
 from formctl.analysis.tables import Row, Verdict, compare
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import CheckpointError, ConfigError
+from formctl.evaluation import evaluate, scenario_configs
 from formctl.io import read_metrics
 
 __all__ = ["ablation_configs", "run_rows", "ablation_verdicts", "CONDITIONS"]
@@ -97,8 +98,6 @@ def run_rows(
     -------
     list of Row
     """
-    from formctl.commands.common import evaluate, scenario_configs
-
     rows: list[Row] = []
     for cond in conditions:
         if cond not in CONDITIONS:

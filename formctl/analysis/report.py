@@ -310,7 +310,7 @@ def reproduce(
         plot_learning_curves,
         plot_trajectories,
     )
-    from formctl.commands.common import evaluate
+    from formctl.evaluation import evaluate
     from formctl.generators import paper_scenario
     from formctl.io import load_episode
 

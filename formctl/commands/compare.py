@@ -20,8 +20,9 @@ from typing import Any
 import numpy as np
 
 from formctl.builder import build_pipeline
-from formctl.commands.common import add_episode_args, add_pipeline_args, evaluate, scenario_configs, spec_from_args
+from formctl.commands.common import add_episode_args, add_pipeline_args, spec_from_args
 from formctl.errors import ConfigError
+from formctl.evaluation import evaluate, scenario_configs
 from formctl.generators import paper_scenario
 from formctl.io import atomic_write_text
 from formctl.pipeline import FilterResult, Guidance, SafetyFilter

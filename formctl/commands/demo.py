@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from formctl.builder import PipelineSpec, build_pipeline
-from formctl.commands.common import evaluate, format_table
+from formctl.commands.common import format_table
+from formctl.evaluation import evaluate
 from formctl.generators import paper_scenario
 from formctl.io import load_episode
 

@@ -10,9 +10,10 @@ from typing import Any
 import numpy as np
 
 from formctl.builder import PipelineSpec, build_pipeline
-from formctl.commands.common import add_episode_args, add_pipeline_args, evaluate, scenario_configs
+from formctl.commands.common import add_episode_args, add_pipeline_args
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
+from formctl.evaluation import evaluate, scenario_configs
 from formctl.io import atomic_write_text
 from formctl.registry import GUIDANCE
 

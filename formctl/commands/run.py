@@ -6,14 +6,8 @@ import argparse
 from pathlib import Path
 
 from formctl.builder import build_pipeline
-from formctl.commands.common import (
-    add_episode_args,
-    add_pipeline_args,
-    evaluate,
-    format_table,
-    scenario_configs,
-    spec_from_args,
-)
+from formctl.commands.common import add_episode_args, add_pipeline_args, format_table, spec_from_args
+from formctl.evaluation import evaluate, scenario_configs
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
