@@ -18,10 +18,11 @@ import time
 
 import numpy as np
 
+from formctl.generators import paper_scenario, random_scenario
 from formctl.safety.audit import audit_step, unsafe_states
 from formctl.safety.barriers import BarrierParams
 from formctl.safety.cbf_qp import make_central_filter, make_decentral_filter
-from formctl.scenario import build_world, paper_scenario, random_scenario
+from formctl.world import build_world
 
 
 def run(filter_name: str, solver: str | None, states: int, scenarios: int, seed: int) -> dict:

@@ -26,7 +26,7 @@ from formctl.builder import FILTER_MODES, PipelineSpec, build_pipeline
 from formctl.dynamics import check_poses
 from formctl.errors import ConfigError, StateError
 from formctl.pipeline import Corrector, Gate, Guidance, Pipeline, SafetyFilter, StageRecord
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["Controller"]
 

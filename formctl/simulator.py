@@ -19,7 +19,7 @@ from formctl.dynamics import check_finite
 from formctl.errors import StateError
 from formctl.metrics import RewardWeights, static_counts, step_metrics
 from formctl.pipeline import Pipeline
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["Rollout", "simulate", "make_rngs"]
 

@@ -9,10 +9,11 @@ import formctl
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.correctors import RandomResidual
 from formctl.errors import ConfigError, FormctlError, StateError
+from formctl.generators import paper_scenario, random_scenario
 from formctl.guidance import PotentialFieldGuidance, VirtualStructureGuidance
 from formctl.pipeline import Pipeline
-from formctl.scenario import build_world, paper_scenario, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ import torch
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.cli import main
 from formctl.errors import CheckpointError, ConfigError
+from formctl.generators import random_scenario
 from formctl.registry import CHECKPOINT_LOADER
 from formctl.rl.export import export_policy, max_residual_difference, to_numpy_policy
 from formctl.rl.exported import EXPORT_FORMAT, NumpyPolicy, OnnxPolicy, load_policy_file
@@ -24,8 +25,8 @@ from formctl.rl.residual import (
     load_shipped_td3_virtual,
     shipped_path,
 )
-from formctl.scenario import build_world, random_scenario
 from formctl.simulator import simulate
+from formctl.world import build_world
 
 TOL = 1e-5
 SHIPPED = {"residual-td3": load_shipped_td3, "residual-ddpg": load_shipped_ddpg,
@@ -108,7 +109,8 @@ import sys
 sys.modules["torch"] = None  # any `import torch` now raises ModuleNotFoundError
 import json, numpy as np
 from formctl.registry import CHECKPOINT_LOADER, load_target
-from formctl.scenario import build_world, random_scenario
+from formctl.generators import random_scenario
+from formctl.world import build_world
 args = json.loads(sys.argv[1])
 world = build_world([random_scenario(s) for s in args["seeds"]])
 poses = world.start + np.random.default_rng(args["pose_seed"]).normal(0.0, args["spread"], world.start.shape)

@@ -10,11 +10,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from formctl.errors import StateError
+from formctl.generators import paper_scenario, random_scenario
 from formctl.safety.audit import audit_step, contact_clearances, margin_values, unsafe_states
 from formctl.safety.barriers import BarrierParams
 from formctl.safety.cbf_qp import make_central_filter, make_decentral_filter
 from formctl.safety.solvers import DEFAULT_SOLVER, installed_solvers
-from formctl.scenario import build_world, paper_scenario, random_scenario
+from formctl.world import build_world
 
 PARAMS = BarrierParams()
 SOLVERS = installed_solvers()

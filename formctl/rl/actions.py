@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["scale_action"]
 

@@ -28,13 +28,15 @@ from gymnasium import spaces
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.dynamics import GaussianDisturbance, check_finite
 from formctl.errors import ConfigError, StateError
+from formctl.generators import random_scenario
 from formctl.metrics import RewardWeights, static_counts, step_metrics
 from formctl.pipeline import Pipeline
 from formctl.rl.actions import scale_action
 from formctl.rl.mismatch import Mismatch, MismatchPlant
 from formctl.rl.observations import local_observations, observation_bounds
 from formctl.safety.gate import ConstantGate, ResidualGate
-from formctl.scenario import ScenarioConfig, build_world, random_scenario
+from formctl.scenario import ScenarioConfig
+from formctl.world import build_world
 
 __all__ = [
     "EnvConfig",

@@ -202,7 +202,8 @@ def max_residual_difference(reference: Any, other: Any, seeds: Sequence[int] = r
     float
         ``max |r_reference - r_other|`` over every robot and both inputs (m/s, rad/s).
     """
-    from formctl.scenario import build_world, random_scenario
+    from formctl.generators import random_scenario
+    from formctl.world import build_world
 
     world = build_world([random_scenario(int(s)) for s in seeds])
     poses = world.start + np.random.default_rng(0).normal(0.0, spread, world.start.shape)

@@ -48,7 +48,7 @@ from formctl.errors import CheckpointError, ConfigError
 from formctl.io import atomic_write
 from formctl.rl.actions import scale_action
 from formctl.rl.observations import OBS_DIM, local_observations
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = [
     "EXPORT_FORMAT",

@@ -19,7 +19,7 @@ import numpy as np
 
 from formctl.dynamics import unicycle_step
 from formctl.safety.barriers import BarrierParams, barrier_values
-from formctl.scenario import World
+from formctl.world import World
 
 __all__ = ["StepAudit", "audit_step", "contact_clearances", "margin_values", "unsafe_states"]
 
