@@ -25,6 +25,7 @@ import numpy as np
 
 import formctl
 from formctl.dynamics import clip_controls
+from formctl.registry import resolve
 from formctl.rl.export import export_policy
 from formctl.rl.exported import NumpyPolicy
 
@@ -49,7 +50,7 @@ def main() -> None:
 
     world = formctl.load_world("paper")
     with tempfile.TemporaryDirectory() as tmp:
-        path = export_policy("residual-td3", Path(tmp) / "td3.npz", format="npz")
+        path = export_policy(resolve("controller", "residual-td3"), Path(tmp) / "td3.npz", format="npz")
         ctl = formctl.Controller(world, guidance="paper", corrector=path, filter="central")
     assert isinstance(ctl.pipeline.corrector, NumpyPolicy)
     rec = formctl.simulate(world, ctl.pipeline, horizon=args.steps)

@@ -57,7 +57,8 @@ def run(guidance: str, seed: int = 0, max_steps: int = 4000) -> dict[str, float]
         offsets=[LINE, DIAMOND], goals=GOALS, obstacles=OBSTACLES, workspace=(-7.0, 7.0, -5.0, 5.0),
         dt=DT, v_max=1.0, omega_max=2.0,
     )
-    ctl = formctl.Controller(world, guidance=guidance, filter="central")
+    # the paper law keeps the formation only with the Kabsch projection; as a controller, its control form
+    ctl = formctl.Controller(world, guidance=guidance, filter="central", projection="control")
     rng = np.random.default_rng(seed)
     groups = [np.arange(3), np.arange(3, 7)]
     poses = start_poses()

@@ -202,6 +202,13 @@ def static_counts(poses: np.ndarray, world: Any) -> StepMetrics:
     """Collision and violation counts of poses ``(B, N, 3)`` in ``world`` (no reward, no errors).
 
     The one place collisions and safety violations are counted; `step_metrics` adds the rest.
+
+    Parameters
+    ----------
+    poses : ndarray, shape (B, N, 3)
+        Poses (m, rad).
+    world : World
+        Supplies d_min, d_safe, d_group, the robot radius (m), obstacles and formations.
     """
     pc = robot_pair_collisions(poses, world.d_min)
     contacts, margin = obstacle_counts(poses[..., 0], poses[..., 1], world.obstacles, world.robot_radius, world.d_safe)
@@ -213,6 +220,16 @@ def step_metrics(poses: np.ndarray, controls: np.ndarray, world: Any, weights: R
     """Every figure of the transition that ended in ``poses`` ``(B, N, 3)`` under ``controls`` ``(B, N, 2)``.
 
     The simulator and the training environments both accumulate episodes from this function.
+
+    Parameters
+    ----------
+    poses : ndarray, shape (B, N, 3)
+        Poses after the transition (post-projection), m and rad.
+    controls : ndarray, shape (B, N, 2)
+        Controls applied in the transition (m/s, rad/s).
+    world : World
+    weights : RewardWeights
+        Weights of Eq. (8).
     """
     counts = static_counts(poses, world)
     fs = world.formations

@@ -14,7 +14,7 @@ MODULES = sorted(m.name for m in pkgutil.walk_packages(formctl.__path__, "formct
 STRICT = ("formctl.dynamics", "formctl.kabsch", "formctl.formations", "formctl.metrics", "formctl.io",
           "formctl.simulator", "formctl._kernels", "formctl.safety.barriers", "formctl.safety.cbf_qp",
           "formctl.safety.projection", "formctl.safety.solvers", "formctl.safety.gate", "formctl.world",
-          "formctl.evaluation")
+          "formctl.evaluation", "formctl.pipeline", "formctl.controller")
 #: Modules whose public classes' public methods must document every parameter too.
 STRICT_METHODS = tuple(f"formctl.analysis.{m}" for m in ("perturbation", "linear", "tables", "ablation", "plots", "report"))
 
