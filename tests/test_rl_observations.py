@@ -109,3 +109,16 @@ def test_observation_module_runs_without_torch():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "(1, 12, 18)" in proc.stdout
+
+
+@given(st.integers(0, 10_000), st.floats(0.0, 4.0), st.integers(0, 5))
+def test_compiled_observation_equals_the_numpy_reference_bit_for_bit(seed, spread, n_obst):
+    from formctl.generators import random_scenario
+    from formctl.rl.observations import local_observations_reference
+    from formctl.world import build_world
+
+    world = build_world(random_scenario(seed, n_obstacles=n_obst))
+    rng = np.random.default_rng(seed)
+    poses = world.start + rng.normal(0.0, spread, world.start.shape)
+    poses[..., 2] = rng.uniform(-np.pi, np.pi, poses.shape[:-1])
+    np.testing.assert_array_equal(local_observations(poses, world), local_observations_reference(poses, world))

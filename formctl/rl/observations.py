@@ -23,11 +23,15 @@ so an observation always lies in its declared space.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from formctl.dynamics import THETA, X, Y
 from formctl.kabsch import centroids
 
-__all__ = ["OBS_DIM", "FIELDS", "FAR", "N_TEAMMATES", "N_OBSTACLES", "local_observations", "observation_bounds", "OBS_SCALE"]
+__all__ = [
+    "OBS_DIM", "FIELDS", "FAR", "N_TEAMMATES", "N_OBSTACLES", "local_observations", "local_observations_reference",
+    "observation_bounds", "OBS_SCALE",
+]
 
 N_TEAMMATES = 2
 N_OBSTACLES = 3
@@ -71,8 +75,8 @@ def _to_body(vec: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
     return out
 
 
-def local_observations(poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 - World (duck-typed)
-    """The local observation of every robot.
+def local_observations_reference(poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 - World (duck-typed)
+    """The local observation of every robot, in plain numpy (the reference `local_observations` equals).
 
     Parameters
     ----------
@@ -126,3 +130,106 @@ def local_observations(poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 
     out[..., FIELDS["obstacles"]] = obs.reshape(b, n, -1)
     lo, hi = observation_bounds(world.workspace)
     return np.clip(out, lo, hi).astype(np.float32)
+
+
+@njit(cache=True)
+def _observe(x, y, th, cos, sin, group, to_goal, obst, lo, hi, far, out):  # pragma: no cover - compiled
+    # The same arithmetic, in the same order, as `local_observations_reference` (so the result is
+    # bit-identical); selections keep the reference's stable order: ties go to the lower index.
+    nb, n = x.shape
+    nl = obst.shape[1]
+    k_obs = min(3, nl)
+    for b in range(nb):
+        for i in range(n):
+            c, s_ = cos[b, i], sin[b, i]
+            row = out[b, i]
+            row[0] = x[b, i]
+            row[1] = y[b, i]
+            row[2] = th[b, i]
+            j1, j2 = -1, -1
+            d1, d2 = np.inf, np.inf
+            for j in range(n):
+                if j == i or group[j] != group[i]:
+                    continue
+                rx = x[b, j] - x[b, i]
+                ry = y[b, j] - y[b, i]
+                d = np.sqrt(rx * rx + ry * ry)
+                if d < d1:
+                    j2, d2 = j1, d1
+                    j1, d1 = j, d
+                elif d < d2:
+                    j2, d2 = j, d
+            for slot in range(2):
+                j = j1 if slot == 0 else j2
+                if j >= 0:
+                    rx = x[b, j] - x[b, i]
+                    ry = y[b, j] - y[b, i]
+                    row[3 + 2 * slot] = c * rx + s_ * ry
+                    row[4 + 2 * slot] = -s_ * rx + c * ry
+                else:
+                    row[3 + 2 * slot] = far
+                    row[4 + 2 * slot] = 0.0
+            gx = to_goal[b, i, 0]
+            gy = to_goal[b, i, 1]
+            row[7] = c * gx + s_ * gy
+            row[8] = -s_ * gx + c * gy
+            best = np.full(3, -1)
+            bestc = np.full(3, np.inf)
+            for m in range(nl):
+                ox = obst[b, m, 0] - x[b, i]
+                oy = obst[b, m, 1] - y[b, i]
+                cl = np.sqrt(ox * ox + oy * oy) - obst[b, m, 2]
+                for q in range(k_obs):
+                    if cl < bestc[q]:
+                        for r in range(k_obs - 1, q, -1):
+                            bestc[r] = bestc[r - 1]
+                            best[r] = best[r - 1]
+                        bestc[q] = cl
+                        best[q] = m
+                        break
+            for q in range(3):
+                base = 9 + 3 * q
+                m = best[q]
+                if m >= 0:
+                    ox = obst[b, m, 0] - x[b, i]
+                    oy = obst[b, m, 1] - y[b, i]
+                    row[base] = c * ox + s_ * oy
+                    row[base + 1] = -s_ * ox + c * oy
+                    row[base + 2] = obst[b, m, 2]
+                else:
+                    row[base] = far
+                    row[base + 1] = 0.0
+                    row[base + 2] = 0.0
+            for f in range(row.shape[0]):
+                row[f] = min(max(row[f], lo[f]), hi[f])
+
+
+def local_observations(poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 - World (duck-typed)
+    """The local observation of every robot (compiled; equal bit for bit to `local_observations_reference`).
+
+    Parameters
+    ----------
+    poses : ndarray, shape (B, N, 3)
+        ``[x, y, theta]`` (m, rad).
+    world : World
+        Supplies formations, goals ``(B, M, 2)``, obstacles ``(B, L, 3)`` and the workspace.
+
+    Returns
+    -------
+    ndarray, shape (B, N, 18), float32
+        See the module docstring for the layout.
+    """
+    poses = np.asarray(poses, dtype=float)
+    b, n = poses.shape[:2]
+    fs = world.formations
+    p = poses[..., [X, Y]]
+    th = np.ascontiguousarray(poses[..., THETA])
+    # cos, sin and the centroids stay in numpy: its SIMD cos/sin may round differently from the
+    # compiled ones, and the reference uses numpy's.
+    to_goal = np.ascontiguousarray((world.goals - centroids(p, fs))[:, fs.group])
+    lo, hi = observation_bounds(world.workspace)
+    out = np.empty((b, n, OBS_DIM))
+    _observe(np.ascontiguousarray(p[..., 0]), np.ascontiguousarray(p[..., 1]), th, np.cos(th), np.sin(th),
+             fs.group.astype(np.int64), to_goal, np.ascontiguousarray(world.obstacles, dtype=np.float64),
+             lo.astype(np.float64), hi.astype(np.float64), FAR, out)
+    return out.astype(np.float32)
