@@ -87,3 +87,14 @@ def test_bad_gate_parameters_are_refused():
         ResidualGate(scale=0.0)
     with pytest.raises(ConfigError, match="lambda_min"):
         ResidualGate(lambda_min=1.5)
+
+
+@given(st.integers(0, 10_000), st.floats(0.0, 4.0), st.integers(0, 4), st.floats(0.5, 4.0), st.floats(0.0, 1.0))
+def test_compiled_gate_equals_the_numpy_reference_bit_for_bit(seed, spread, n_obst, scale, lambda_min):
+    from formctl.generators import random_scenario
+    from formctl.world import build_world
+
+    world = build_world(random_scenario(seed, n_obstacles=n_obst))
+    poses = world.start + np.random.default_rng(seed).normal(0.0, spread, world.start.shape)
+    g = ResidualGate(scale, lambda_min)
+    np.testing.assert_array_equal(g.gate(poses, world), g.gate_reference(poses, world))

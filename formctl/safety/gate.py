@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from formctl.errors import ConfigError
 from formctl.kabsch import centroids
@@ -42,7 +43,17 @@ class ResidualGate:
             raise ConfigError(f"gate.lambda_min must be in [0, 1], got {self.lambda_min}")
 
     def gate(self, poses: np.ndarray, world: World) -> np.ndarray:
-        """``lambda`` per robot, ``(B, N)``."""
+        """``lambda`` per robot, ``(B, N)`` (compiled; equal bit for bit to `gate_reference`)."""
+        fs = world.formations
+        goal = np.linalg.norm(centroids(poses, fs) - world.goals, axis=-1)[:, fs.group]
+        out = np.empty(goal.shape)
+        _min_rule(np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]), goal,
+                  np.ascontiguousarray(world.obstacles, dtype=np.float64), float(world.d_safe), float(self.scale),
+                  float(self.lambda_min), out)
+        return out
+
+    def gate_reference(self, poses: np.ndarray, world: World) -> np.ndarray:
+        """``lambda`` per robot, ``(B, N)``, in plain numpy."""
         fs = world.formations
         goal = np.linalg.norm(centroids(poses, fs) - world.goals, axis=-1)[:, fs.group]
         if world.obstacles.shape[1]:
@@ -52,6 +63,20 @@ class ResidualGate:
         else:
             nearest = goal
         return np.clip(nearest / self.scale, self.lambda_min, 1.0)
+
+
+@njit(cache=True)
+def _min_rule(x, y, goal, obst, d_safe, scale, lambda_min, out):  # pragma: no cover - compiled
+    nb, n = x.shape
+    for b in range(nb):
+        for i in range(n):
+            nearest = np.inf
+            for m in range(obst.shape[1]):
+                dx = x[b, i] - obst[b, m, 0]
+                dy = y[b, i] - obst[b, m, 1]
+                nearest = min(nearest, np.sqrt(dx * dx + dy * dy) - obst[b, m, 2] - d_safe)
+            nearest = min(nearest, goal[b, i])
+            out[b, i] = min(max(nearest / scale, lambda_min), 1.0)
 
 
 @dataclass(frozen=True)
