@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["separation_velocity", "count_pairs_below", "obstacle_repulsion", "obstacle_counts", "kabsch_contiguous"]
+__all__ = ["field_velocity", "separation_velocity", "count_pairs_below", "obstacle_repulsion", "obstacle_counts", "kabsch_contiguous"]
 
 
 @njit(cache=True)
@@ -123,6 +123,82 @@ def obstacle_repulsion(
     _obstacle_repulsion(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
                         np.ascontiguousarray(obstacles, dtype=np.float64), float(d_safe), float(k), float(h0),
                         float(h_floor), vx, vy)
+    return vx, vy
+
+
+@njit(cache=True)
+def _field(x, y, group, cx, cy, gx, gy, cruise, inv_slow, obs, d_safe, k_obs, h0, h_floor,
+           k_sep, d_sep, d_floor, vx, vy):  # pragma: no cover - compiled
+    # attraction per formation, then (attraction + obstacle repulsion) + separation, in the order
+    # and with the arithmetic of the numpy expression it replaces (bit-identical results)
+    nb, n = x.shape
+    nm = cx.shape[1]
+    ax = np.empty((nb, nm))
+    ay = np.empty((nb, nm))
+    for b in range(nb):
+        for m in range(nm):
+            tx = gx[b, m] - cx[b, m]
+            ty = gy[b, m] - cy[b, m]
+            dist = np.sqrt(tx * tx + ty * ty)
+            f = cruise * min(1.0 / max(dist, 1e-9), inv_slow)
+            ax[b, m] = tx * f
+            ay[b, m] = ty * f
+    ox = np.zeros((nb, n))
+    oy = np.zeros((nb, n))
+    if obs.shape[1]:
+        _obstacle_repulsion(x, y, obs, d_safe, k_obs, h0, h_floor, ox, oy)
+    sx = np.zeros((nb, n))
+    sy = np.zeros((nb, n))
+    _separation(x, y, k_sep, d_sep, d_floor, sx, sy)
+    for b in range(nb):
+        for i in range(n):
+            px = ax[b, group[i]]
+            py = ay[b, group[i]]
+            if obs.shape[1]:
+                px = px + ox[b, i]
+                py = py + oy[b, i]
+            vx[b, i] = px + sx[b, i]
+            vy[b, i] = py + sy[b, i]
+
+
+def field_velocity(
+    x: np.ndarray, y: np.ndarray, group: np.ndarray, centroids: np.ndarray, goals: np.ndarray, cruise: float,
+    slow_radius: float, obstacles: np.ndarray, d_safe: float, k_obstacle: float, h0: float, k_sep: float,
+    d_sep: float, h_floor: float = 0.05, d_floor: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Goal attraction + obstacle repulsion + robot separation of the paper's law, in one pass.
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (B, N)
+        Positions, metres.
+    group : ndarray of int, shape (N,)
+        Formation of every robot.
+    centroids, goals : ndarray, shape (B, M, 2)
+        Formation centroids and their goals, metres.
+    cruise, slow_radius : float
+        Attraction speed (m/s) and the distance within which it falls linearly to zero (m).
+    obstacles : ndarray, shape (B, L, 3)
+        ``[x, y, r]``, metres.
+    d_safe, k_obstacle, h0 : float
+        As in `obstacle_repulsion` (m, m^3/s, m).
+    k_sep, d_sep : float
+        As in `separation_velocity` (m^3/s, m).
+    h_floor, d_floor : float
+        Clearance and distance floors, metres.
+
+    Returns
+    -------
+    (vx, vy) : ndarrays, shape (B, N), m/s
+    """
+    f64 = np.float64
+    vx = np.empty(x.shape)
+    vy = np.empty(x.shape)
+    _field(np.ascontiguousarray(x, dtype=f64), np.ascontiguousarray(y, dtype=f64), group.astype(np.int64),
+           np.ascontiguousarray(centroids[..., 0]), np.ascontiguousarray(centroids[..., 1]),
+           np.ascontiguousarray(goals[..., 0], dtype=f64), np.ascontiguousarray(goals[..., 1], dtype=f64),
+           float(cruise), 1.0 / float(slow_radius), np.ascontiguousarray(obstacles, dtype=f64), float(d_safe),
+           float(k_obstacle), float(h0), float(h_floor), float(k_sep), float(d_sep), float(d_floor), vx, vy)
     return vx, vy
 
 

@@ -31,3 +31,4 @@ def test_compare_refuses_unknown_names(tmp_path, capsys):
     assert "bogus" in capsys.readouterr().err
     assert main(["compare", "--conditions", "windy", "--out", str(tmp_path / "y")]) == 2
     assert "windy" in capsys.readouterr().err
+

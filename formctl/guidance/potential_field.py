@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from formctl._kernels import obstacle_repulsion, separation_velocity
+from formctl._kernels import field_velocity
 from formctl.dynamics import THETA, check_poses, wrap_angle
 from formctl.kabsch import centroids
 from formctl.world import World
@@ -94,23 +94,11 @@ class PotentialFieldGuidance:
         """Desired planar velocity of every robot, ``(B, N, 2)`` m/s."""
         g = self.gains
         fs = world.formations
-        x, y = poses[..., 0], poses[..., 1]
         c = centroids(poses, fs)
-        to_goal = world.goals - c
-        dist = np.sqrt((to_goal**2).sum(-1))[..., None]
-        attract = to_goal * (g.cruise_speed * np.minimum(1.0 / np.maximum(dist, 1e-9), 1.0 / g.slow_radius))
-        v = attract[:, fs.group]
-        vx, vy = v[..., 0], v[..., 1]
-
-        if world.obstacles.shape[1]:
-            ox, oy = obstacle_repulsion(x, y, world.obstacles, world.d_safe, g.k_obstacle, g.obstacle_influence)
-            vx = vx + ox
-            vy = vy + oy
-
-        sx, sy = separation_velocity(x, y, g.k_separation, g.separation_distance)
-        vx = vx + sx
-        vy = vy + sy
-
+        vx, vy = field_velocity(
+            poses[..., 0], poses[..., 1], fs.group, c, world.goals, g.cruise_speed, g.slow_radius, world.obstacles,
+            world.d_safe, g.k_obstacle, g.obstacle_influence, g.k_separation, g.separation_distance,
+        )
         if fs.n_formations > 1:
             cx = c[..., 0][:, :, None] - c[..., 0][:, None, :]
             cy = c[..., 1][:, :, None] - c[..., 1][:, None, :]
