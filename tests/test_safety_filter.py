@@ -277,3 +277,21 @@ def test_filtered_rollouts_are_seeded_deterministic():
     b = simulate(world, pipe, rng=[np.random.default_rng(s) for s in (1, 2)], horizon=60)
     np.testing.assert_array_equal(a.poses, b.poses)
     np.testing.assert_array_equal(a.controls, b.controls)
+
+
+@given(st.integers(0, 10_000), st.integers(1, 12), st.integers(0, 30))
+def test_direct_daqp_call_equals_the_qpsolvers_wrapper(seed, n, m):
+    from qpsolvers import Problem, solve_problem
+
+    from formctl.safety.solvers import solve_qp
+
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=n)
+    G = rng.normal(size=(m, n))
+    h = rng.normal(size=m) + 0.5
+    lb, ub = np.full(n, -1.4), np.full(n, 1.4)
+    ours = solve_qp("daqp", np.eye(n), q, G if m else None, h if m else None, lb, ub)
+    ref = solve_problem(Problem(np.eye(n), q, G if m else None, h if m else None, lb=lb, ub=ub), solver="daqp")
+    assert ours.found == bool(ref.found)
+    if ours.found:
+        np.testing.assert_array_equal(ours.x, ref.x)

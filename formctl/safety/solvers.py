@@ -153,6 +153,8 @@ def solve_qp(
     -------
     QpResult
     """
+    if solver == "daqp":
+        return _solve_daqp(P, q, G, h, lb, ub)
     from qpsolvers import Problem, solve_problem
 
     be = BACKENDS.get(solver, Backend())
@@ -174,6 +176,35 @@ def solve_qp(
     except Exception:  # noqa: BLE001 - any backend failure becomes "not found"; the filter falls back
         x, found = None, False
     return QpResult(x=None if x is None else np.asarray(x, float), found=found, seconds=time.perf_counter() - t0)
+
+
+def _solve_daqp(
+    P: np.ndarray, q: np.ndarray, G: np.ndarray | None, h: np.ndarray | None, lb: np.ndarray, ub: np.ndarray
+) -> QpResult:
+    """DAQP called directly with the arrays qpsolvers' DAQP wrapper would build (the same answer).
+
+    The filter's QPs are tiny (a dozen variables), so the wrapper's problem and solution objects
+    cost more than the solve; this skips them. Box bounds are DAQP's simple bounds (the first
+    ``n`` entries of ``bupper``/``blower``), then one row per inequality.
+    """
+    import daqp
+
+    n = q.size
+    m = 0 if G is None else G.shape[0]
+    bupper = np.empty(n + m)
+    blower = np.full(n + m, -1e30)
+    bupper[:n] = ub
+    blower[:n] = lb
+    if m:
+        bupper[n:] = h
+    t0 = time.perf_counter()
+    try:
+        x, _, exitflag, _ = daqp.solve(P, q, G if m else np.zeros((0, n)), bupper, blower,
+                                       np.zeros(n + m, dtype=np.intc))
+        found = exitflag > 0 and np.all(np.isfinite(x))
+    except Exception:  # noqa: BLE001 - any backend failure becomes "not found"; the filter falls back
+        x, found = None, False
+    return QpResult(x=np.asarray(x, float) if found else None, found=bool(found), seconds=time.perf_counter() - t0)
 
 
 class PersistentOsqp:
