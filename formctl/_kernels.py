@@ -128,7 +128,7 @@ def obstacle_repulsion(
 
 @njit(cache=True)
 def _field(x, y, group, cx, cy, gx, gy, cruise, inv_slow, obs, d_safe, k_obs, h0, h_floor,
-           k_sep, d_sep, d_floor, vx, vy):  # pragma: no cover - compiled
+           k_sep, d_sep, d_floor, k_group, reach, group_x, group_y, vx, vy):  # pragma: no cover - compiled
     # attraction per formation, then (attraction + obstacle repulsion) + separation, in the order
     # and with the arithmetic of the numpy expression it replaces (bit-identical results)
     nb, n = x.shape
@@ -159,14 +159,36 @@ def _field(x, y, group, cx, cy, gx, gy, cruise, inv_slow, obs, d_safe, k_obs, h0
                 py = py + oy[b, i]
             vx[b, i] = px + sx[b, i]
             vy[b, i] = py + sy[b, i]
+    if nm < 2:
+        return
+    if group_x.shape[1] == 0:  # formation repulsion here; numpy's sum is sequential below 8 terms
+        group_x = np.zeros((nb, nm))
+        group_y = np.zeros((nb, nm))
+        for b in range(nb):
+            for m in range(nm):
+                tx = 0.0
+                ty = 0.0
+                for k in range(nm):
+                    ex = cx[b, m] - cx[b, k]
+                    ey = cy[b, m] - cy[b, k]
+                    dd = np.sqrt(ex * ex + ey * ey)
+                    mag = 0.0 if k == m else k_group * max(reach - dd, 0.0) / max(dd, 1e-9)
+                    tx = tx + mag * ex
+                    ty = ty + mag * ey
+                group_x[b, m] = tx
+                group_y[b, m] = ty
+    for b in range(nb):
+        for i in range(n):
+            vx[b, i] = vx[b, i] + group_x[b, group[i]]
+            vy[b, i] = vy[b, i] + group_y[b, group[i]]
 
 
 def field_velocity(
     x: np.ndarray, y: np.ndarray, group: np.ndarray, centroids: np.ndarray, goals: np.ndarray, cruise: float,
     slow_radius: float, obstacles: np.ndarray, d_safe: float, k_obstacle: float, h0: float, k_sep: float,
-    d_sep: float, h_floor: float = 0.05, d_floor: float = 0.05,
+    d_sep: float, k_group: float = 0.0, reach: float = 0.0, h_floor: float = 0.05, d_floor: float = 0.05,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Goal attraction + obstacle repulsion + robot separation of the paper's law, in one pass.
+    """Goal attraction + obstacle repulsion + robot separation + formation repulsion of the paper's law.
 
     Parameters
     ----------
@@ -184,6 +206,9 @@ def field_velocity(
         As in `obstacle_repulsion` (m, m^3/s, m).
     k_sep, d_sep : float
         As in `separation_velocity` (m^3/s, m).
+    k_group, reach : float
+        Formation repulsion ``k_group max(reach - d, 0) / d`` along the centroid offset ``d``
+        (m/s per m, m); 0 switches it off.
     h_floor, d_floor : float
         Clearance and distance floors, metres.
 
@@ -194,11 +219,23 @@ def field_velocity(
     f64 = np.float64
     vx = np.empty(x.shape)
     vy = np.empty(x.shape)
+    m = centroids.shape[1]
+    gxy = np.zeros((x.shape[0], 0))
+    if m >= 8 and k_group:  # numpy sums 8 or more terms pairwise: keep its expression, and its rounding
+        ex = centroids[..., 0][:, :, None] - centroids[..., 0][:, None, :]
+        ey = centroids[..., 1][:, :, None] - centroids[..., 1][:, None, :]
+        dd = np.sqrt(ex * ex + ey * ey)
+        mag = k_group * np.maximum(reach - dd, 0.0) / np.maximum(dd, 1e-9)
+        mag[:, np.arange(m), np.arange(m)] = 0.0
+        gx_, gy_ = (mag * ex).sum(-1), (mag * ey).sum(-1)
+    else:
+        gx_ = gy_ = gxy
     _field(np.ascontiguousarray(x, dtype=f64), np.ascontiguousarray(y, dtype=f64), group.astype(np.int64),
            np.ascontiguousarray(centroids[..., 0]), np.ascontiguousarray(centroids[..., 1]),
            np.ascontiguousarray(goals[..., 0], dtype=f64), np.ascontiguousarray(goals[..., 1], dtype=f64),
            float(cruise), 1.0 / float(slow_radius), np.ascontiguousarray(obstacles, dtype=f64), float(d_safe),
-           float(k_obstacle), float(h0), float(h_floor), float(k_sep), float(d_sep), float(d_floor), vx, vy)
+           float(k_obstacle), float(h0), float(h_floor), float(k_sep), float(d_sep), float(d_floor), float(k_group),
+           float(reach), gx_, gy_, vx, vy)
     return vx, vy
 
 

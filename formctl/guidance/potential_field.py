@@ -98,17 +98,8 @@ class PotentialFieldGuidance:
         vx, vy = field_velocity(
             poses[..., 0], poses[..., 1], fs.group, c, world.goals, g.cruise_speed, g.slow_radius, world.obstacles,
             world.d_safe, g.k_obstacle, g.obstacle_influence, g.k_separation, g.separation_distance,
+            g.k_group, world.d_group + g.group_influence,
         )
-        if fs.n_formations > 1:
-            cx = c[..., 0][:, :, None] - c[..., 0][:, None, :]
-            cy = c[..., 1][:, :, None] - c[..., 1][:, None, :]
-            dd = np.sqrt(cx * cx + cy * cy)
-            reach = world.d_group + g.group_influence
-            mag = g.k_group * np.maximum(reach - dd, 0.0) / np.maximum(dd, 1e-9)
-            m = fs.n_formations
-            mag[:, np.arange(m), np.arange(m)] = 0.0
-            vx = vx + (mag * cx).sum(-1)[:, fs.group]
-            vy = vy + (mag * cy).sum(-1)[:, fs.group]
         return np.stack([vx, vy], axis=-1)
 
     def command(self, poses: np.ndarray, world: World, state: None) -> tuple[np.ndarray, None]:

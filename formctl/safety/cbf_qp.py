@@ -79,6 +79,8 @@ def row_violation(A: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _as_real(array: Any, name: str) -> np.ndarray:
+    if type(array) is np.ndarray and array.dtype == np.float64:  # the common case, checked cheaply
+        return array
     arr = np.asarray(array)
     if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
                                    or arr.dtype == np.bool_):
@@ -250,8 +252,9 @@ class CentralCbfFilter:
         solved = margin.min(-1, initial=0.0) >= 0.0
         if self._warm is None or self._warm.shape != v.shape:
             self._warm = np.zeros_like(v)
-        eye, lb, ub = _box(n, vmax)
         touched = np.flatnonzero(~solved)
+        if touched.size:
+            eye, lb, ub = _box(n, vmax)
         slack = np.zeros(bsz)
         for e in touched:
             Ae, be = A[e], b[e]
