@@ -48,3 +48,18 @@ def test_library_modules_do_not_import_the_cli():
         bad = sorted(m for m in _imported(tree, module, path.name == "__init__.py") if _is_cli(m))
         offenders += [f"{module} imports {m}" for m in bad]
     assert not offenders, "library code must not import the CLI:\n" + "\n".join(offenders)
+
+
+def test_correctors_and_the_controller_import_no_environment_or_torch():
+    """The torch policy needs no gymnasium; the controller and exported policies need neither torch nor gymnasium."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import formctl.rl.residual; bad = [m for m in ('gymnasium', 'pettingzoo') if m in sys.modules]; "
+            "import formctl.rl.exported, formctl.controller; print(bad)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[]"
+    code = ("import sys; import formctl, formctl.rl.exported, formctl.controller; "
+            "print([m for m in ('torch', 'gymnasium', 'casadi') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[]"
