@@ -12,12 +12,13 @@ from typing import Any
 
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
-from formctl.pipeline import Pipeline, UnicyclePlant
+from formctl.pipeline import Gate, Pipeline, UnicyclePlant
 from formctl.registry import CHECKPOINT_LOADER, CONTROLLERS, FILTERS, GUIDANCE, PROJECTIONS, load_target, resolve
 
-__all__ = ["PipelineSpec", "build_pipeline", "PROJECTION_MODES", "FILTER_MODES"]
+__all__ = ["PipelineSpec", "build_pipeline", "make_gate", "PROJECTION_MODES", "FILTER_MODES", "GATE_MODES"]
 
 PROJECTION_MODES = ("state", "safe-state", "control", "off")
+GATE_MODES = ("min-rule", "none", "goal-fade", "no-regret")
 FILTER_MODES = ("none", "central", "decentral")
 
 
@@ -43,7 +44,9 @@ class PipelineSpec:
     noise : bool
         The paper's Gaussian disturbance.
     gate : str
-        ``min-rule`` (the paper's adaptive gate) or ``none`` (lambda = 1).
+        ``min-rule`` (the paper's adaptive gate), ``none`` (lambda = 1), or formctl's no-regret
+        safeguards over the min rule: ``goal-fade`` (the residual fades out near the goal) and
+        ``no-regret`` (goal fade plus the progress monitor; `formctl.safety.safeguard`).
     gate_scale, lambda_min : float
         Gate parameters (m, dimensionless).
     """
@@ -70,8 +73,8 @@ class PipelineSpec:
             )
         if not 0.0 <= self.alpha <= 1.0:
             raise ConfigError(f"--alpha: must be in [0, 1], got {self.alpha}")
-        if self.gate not in ("min-rule", "none"):
-            raise ConfigError(f"--gate: unknown gate {self.gate!r}; choose from min-rule, none")
+        if self.gate not in GATE_MODES:
+            raise ConfigError(f"--gate: unknown gate {self.gate!r}; choose from {', '.join(GATE_MODES)}")
         if self.controller is not None and self.controller not in CONTROLLERS and not Path(self.controller).exists():
             raise ConfigError(
                 f"--controller: {self.controller!r} is neither a registered controller "
@@ -83,6 +86,23 @@ class PipelineSpec:
         return asdict(self)
 
 
+def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2) -> Gate:
+    """The gate named ``name`` (one of `GATE_MODES`), over the min rule with ``scale`` (m) and ``lambda_min``."""
+    from formctl.safety.gate import ConstantGate, ResidualGate
+    from formctl.safety.safeguard import GoalFadeGate, no_regret_gate
+
+    if name == "none":
+        return ConstantGate(1.0)
+    base = ResidualGate(scale, lambda_min)
+    if name == "goal-fade":
+        return GoalFadeGate(base)
+    if name == "no-regret":
+        return no_regret_gate(base)
+    if name != "min-rule":
+        raise ConfigError(f"--gate: unknown gate {name!r}; choose from {', '.join(GATE_MODES)}")
+    return base
+
+
 def build_pipeline(spec: PipelineSpec) -> Pipeline:
     """Instantiate the stages named by ``spec``.
 
@@ -91,8 +111,6 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
     ConfigError
         If a named stage is unknown or its optional dependency is missing.
     """
-    from formctl.safety.gate import ConstantGate, ResidualGate
-
     guidance = resolve("guidance", spec.guidance)
     corrector = gate = None
     if spec.controller is not None:
@@ -100,7 +118,7 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
             corrector = resolve("controller", spec.controller)
         else:
             corrector = load_target(CHECKPOINT_LOADER, "--controller", path=spec.controller)
-        gate = ResidualGate(spec.gate_scale, spec.lambda_min) if spec.gate == "min-rule" else ConstantGate(1.0)
+        gate = make_gate(spec.gate, spec.gate_scale, spec.lambda_min)
     safety_filter = None
     if spec.filter != "none":
         opts = {} if spec.solver is None else {"solver": spec.solver}

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from formctl.builder import FILTER_MODES, PipelineSpec, build_pipeline
+from formctl.builder import FILTER_MODES, GATE_MODES, PipelineSpec, build_pipeline, make_gate
 from formctl.dynamics import check_poses
 from formctl.errors import ConfigError, StateError
 from formctl.pipeline import Corrector, Gate, Guidance, Pipeline, SafetyFilter, StageRecord
@@ -58,7 +58,8 @@ class Controller:
         checkpoint or exported policy file (``.pt``, ``.npz``, ``.onnx``), or an object with
         the `formctl.pipeline.Corrector` protocol. ``None``: guidance only.
     gate : str or Gate
-        ``min-rule`` (the paper's adaptive gate, Eq. 9), ``none`` (lambda = 1) or a `Gate`;
+        ``min-rule`` (the paper's adaptive gate, Eq. 9), ``none`` (lambda = 1), the no-regret
+        safeguards ``goal-fade`` and ``no-regret`` (`formctl.safety.safeguard`), or a `Gate`;
         used only with a corrector.
     filter : str or SafetyFilter, optional
         ``central``, ``decentral``, ``none``/``None``, or an object with the `SafetyFilter`
@@ -112,7 +113,7 @@ class Controller:
             solver=solver,
             projection="control" if projection == "control" else "off",
             alpha=alpha,
-            gate=_stage_name(gate, "gate", ("min-rule", "none")) or "min-rule",
+            gate=_stage_name(gate, "gate", GATE_MODES) or "min-rule",
         )
         if solver is not None and spec.filter == "none":
             raise ConfigError(f"solver: {solver!r} given without a named filter")
@@ -124,9 +125,7 @@ class Controller:
                 raise ConfigError("corrector: needs a residual(poses, world, u_guide) method (the Corrector protocol)")
             pipe = replace(pipe, corrector=corrector)
             if isinstance(gate, str):
-                from formctl.safety.gate import ConstantGate, ResidualGate
-
-                pipe = replace(pipe, gate=ResidualGate() if gate == "min-rule" else ConstantGate(1.0))
+                pipe = replace(pipe, gate=make_gate(gate))
         if not isinstance(gate, str):
             pipe = replace(pipe, gate=gate)
         if filter is not None and filter_name is None:

@@ -34,6 +34,10 @@ class RandomResidual:
             raise ConfigError(f"bound: must be in [0, 1] (a fraction of the input bounds), got {self.bound}")
         self.rng = np.random.default_rng(self.seed)
 
+    def reset(self) -> None:
+        """Restart the residual sequence from ``seed`` (every run of a pipeline starts here)."""
+        self.rng = np.random.default_rng(self.seed)
+
     def residual(self, poses: np.ndarray, world: World, u_guide: np.ndarray) -> np.ndarray:
         """Residual ``(B, N, 2)`` in m/s and rad/s."""
         return self.rng.uniform(-1.0, 1.0, u_guide.shape) * self.bound * world.bounds

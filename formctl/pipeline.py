@@ -270,7 +270,8 @@ class Pipeline:
         }
 
     def reset(self, world: World, poses: np.ndarray) -> Any:
-        """Start an episode: clear the filter's warm start and return the guidance state.
+        """Start an episode: reset the stages that keep state (filter warm start, a monitoring gate,
+        a stateful corrector) and return the guidance state.
 
         Parameters
         ----------
@@ -278,9 +279,10 @@ class Pipeline:
         poses : ndarray, shape (B, N, 3)
             Start poses (m, rad).
         """
-        reset_filter = getattr(self.safety_filter, "reset", None)
-        if reset_filter is not None:
-            reset_filter()
+        for stage in (self.safety_filter, self.gate, self.corrector):  # stages that keep state between calls
+            reset_stage = getattr(stage, "reset", None)
+            if callable(reset_stage):
+                reset_stage()
         return self.guidance.reset(world, poses)
 
     def control(

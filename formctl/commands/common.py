@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from formctl.builder import FILTER_MODES, PROJECTION_MODES, PipelineSpec
+from formctl.builder import FILTER_MODES, GATE_MODES, PROJECTION_MODES, PipelineSpec
 
 __all__ = [
     "add_pipeline_args",
@@ -26,7 +26,8 @@ def add_pipeline_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", default=None, help="QP backend of the filter (qpsolvers name)")
     p.add_argument("--projection", default="state", choices=PROJECTION_MODES, help="Kabsch projection mode")
     p.add_argument("--alpha", type=float, default=0.8, help="projection fraction in [0, 1]")
-    p.add_argument("--gate", default="min-rule", choices=("min-rule", "none"), help="residual gate (none: lambda = 1)")
+    p.add_argument("--gate", default="min-rule", choices=GATE_MODES,
+                   help="residual gate (none: lambda = 1; goal-fade, no-regret: formctl's safeguards)")
     p.add_argument("--noise", action="store_true", help="the paper's Gaussian disturbance")
 
 

@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from formctl.builder import PipelineSpec, build_pipeline
+from formctl.builder import PipelineSpec, build_pipeline, make_gate
 from formctl.dynamics import GaussianDisturbance, check_finite
 from formctl.errors import ConfigError, StateError
 from formctl.generators import random_scenario
@@ -34,7 +34,6 @@ from formctl.pipeline import Pipeline
 from formctl.rl.actions import scale_action
 from formctl.rl.mismatch import Mismatch, MismatchPlant
 from formctl.rl.observations import local_observations, observation_bounds
-from formctl.safety.gate import ConstantGate, ResidualGate
 from formctl.scenario import ScenarioConfig
 from formctl.world import build_world
 
@@ -95,6 +94,9 @@ class EnvConfig:
         if unknown:
             raise ConfigError(f"env.reward: unknown weight(s) {', '.join(sorted(unknown))}")
         Mismatch(**self.mismatch)  # validates the keys and values
+        if self.gate == "no-regret":  # its monitor keeps per-episode state, which individual env resets would mix
+            raise ConfigError("env.gate: 'no-regret' keeps per-episode state; train with min-rule or goal-fade and "
+                              "add the progress monitor at evaluation")
 
     def spec(self) -> PipelineSpec:
         """The guidance/filter/projection part as a `PipelineSpec` (no corrector)."""
@@ -124,7 +126,7 @@ class EnvConfig:
 def make_pipeline(cfg: EnvConfig) -> Pipeline:
     """The pipeline of ``cfg`` with the gate set and the plant replaced when there is mismatch."""
     pipe = build_pipeline(cfg.spec())
-    pipe.gate = ResidualGate(cfg.gate_scale, cfg.lambda_min) if cfg.gate == "min-rule" else ConstantGate(1.0)
+    pipe.gate = make_gate(cfg.gate, cfg.gate_scale, cfg.lambda_min)
     mm = Mismatch(**cfg.mismatch)
     if not mm.nominal:
         pipe.plant = MismatchPlant(mm, GaussianDisturbance() if cfg.noise else None)

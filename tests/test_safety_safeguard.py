@@ -1,0 +1,88 @@
+"""No-regret safeguards: the goal fade and the progress monitor."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from formctl.builder import PipelineSpec, build_pipeline, make_gate
+from formctl.errors import ConfigError
+from formctl.generators import paper_scenario, random_scenario
+from formctl.kabsch import centroids
+from formctl.safety.gate import ConstantGate, ResidualGate
+from formctl.safety.safeguard import GoalFadeGate, ProgressMonitorGate, no_regret_gate
+from formctl.simulator import make_rngs, simulate
+from formctl.world import build_world
+
+WORLD = build_world(paper_scenario())
+
+
+def _at_distance(world, d):
+    """The start poses shifted so that every formation centroid sits ``d`` m from its goal."""
+    poses = world.start.copy()
+    c = centroids(poses, world.formations)
+    direction = (c - world.goals) / np.linalg.norm(c - world.goals, axis=-1, keepdims=True)
+    shift = (world.goals + d[..., None] * direction - c)[:, world.formations.group]
+    poses[..., :2] += shift
+    return poses
+
+
+@given(st.floats(0.0, 6.0), st.floats(0.1, 3.0))
+def test_goal_fade_is_the_base_gate_times_a_ramp(d, fade):
+    gate = GoalFadeGate(ConstantGate(1.0), fade)
+    lam = gate.gate(_at_distance(WORLD, np.full((1, 3), d)), WORLD)
+    expected = np.clip((d - WORLD.goal_radius) / fade, 0.0, 1.0)
+    np.testing.assert_allclose(lam, expected, atol=1e-9)
+
+
+def test_goal_fade_switches_the_residual_off_inside_the_goal_region_only():
+    gate = GoalFadeGate(ResidualGate())
+    near = gate.gate(_at_distance(WORLD, np.full((1, 3), 0.1)), WORLD)
+    far = _at_distance(WORLD, np.full((1, 3), 5.0))
+    assert np.all(near == 0.0)
+    np.testing.assert_array_equal(gate.gate(far, WORLD), ResidualGate().gate(far, WORLD))
+
+
+def test_progress_monitor_hands_back_a_stalled_formation_and_only_it():
+    gate = ProgressMonitorGate(ConstantGate(1.0), window=10, min_progress=0.25)
+    dist = np.array([[5.0, 5.0, 5.0]])
+    for k in range(30):
+        dist = dist - np.array([[0.1, 0.0, 0.1]])  # formation 1 stalls, the others approach
+        lam = gate.gate(_at_distance(WORLD, dist), WORLD)
+        if k < 10:
+            assert np.all(lam == 1.0)
+    group = WORLD.formations.group
+    assert np.all(lam[0, group == 1] == 0.0) and np.all(lam[0, group != 1] == 1.0)
+    np.testing.assert_array_equal(gate.switched_off, [[False, True, False]])
+    gate.reset()
+    assert gate.switched_off is None and np.all(gate.gate(_at_distance(WORLD, dist), WORLD)[0, group != 1] == 1.0)
+
+
+def test_progress_monitor_hands_over_inside_the_settle_region():
+    gate = ProgressMonitorGate(ConstantGate(1.0), window=100, settle=0.3)
+    lam = gate.gate(_at_distance(WORLD, np.array([[0.4, 3.0, 3.0]])), WORLD)
+    assert np.all(lam[0, WORLD.formations.group == 0] == 0.0) and np.all(lam[0, WORLD.formations.group != 0] == 1.0)
+
+
+@pytest.mark.parametrize("kwargs,field", [(dict(window=0), "window"), (dict(window=2.5), "window"),
+                                          (dict(min_progress=-1.0), "min_progress"), (dict(settle=np.nan), "settle")])
+def test_bad_monitor_parameters_are_refused(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        ProgressMonitorGate(ConstantGate(1.0), **kwargs)
+    with pytest.raises(ConfigError, match="fade"):
+        GoalFadeGate(ConstantGate(1.0), fade=0.0)
+
+
+def test_named_gates_and_the_monitor_reset_between_runs():
+    assert isinstance(make_gate("no-regret"), ProgressMonitorGate)
+    assert isinstance(make_gate("goal-fade"), GoalFadeGate)
+    pipe = build_pipeline(PipelineSpec(controller="random", gate="no-regret"))
+    world = build_world([random_scenario(s) for s in (1, 2)])
+    a = simulate(world, pipe, rng=make_rngs([0, 1]), horizon=120)
+    b = simulate(world, pipe, rng=make_rngs([0, 1]), horizon=120)  # same objects: the monitor must start fresh
+    np.testing.assert_array_equal(a.poses, b.poses)
+    assert isinstance(no_regret_gate(ResidualGate()).base, GoalFadeGate)
+
+
+def test_paper_preset_keeps_the_paper_gate():
+    assert PipelineSpec().gate == "min-rule"
