@@ -1,0 +1,192 @@
+"""Seeded families of large scenarios, for scaling studies (used like `random_scenario`).
+
+`FAMILIES` maps a family name to its generator; every generator takes a seed (int or numpy
+Generator) first and a size second, and returns a `ScenarioConfig` that went through the normal
+`validate_scenario`. The same seed and size give the same scenario.
+
+* ``grid-crossing`` (`grid_crossing`): formations on a square grid at a fixed spacing (constant
+  density as the count grows); the grid is cut into 2 x 2 quads and every formation goes to the
+  diagonally opposite cell of its quad, so the (up to) four paths of every quad cross at its
+  centre. Obstacles sit on a random subset of the corners between quads, away from every path.
+* ``ring`` (`ring`): formations evenly spaced on a circle, each going to the antipodal point, so
+  every path crosses the centre; a few obstacles inside the ring.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from formctl.errors import ConfigError
+from formctl.scenario import FormationSpec, ObstacleSpec, ScenarioConfig, validate_scenario
+
+__all__ = ["FAMILIES", "grid_crossing", "ring", "make_family"]
+
+_SHAPES = ("triangle", "square", "x")
+
+
+def _rng(seed: int | np.random.Generator) -> np.random.Generator:
+    return seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+
+
+def _shapes(rng: np.random.Generator, n: int, shapes: Sequence[str]) -> list[str]:
+    """``n`` shapes cycling through ``shapes`` (so the robot count is exact), in a seeded order."""
+    if not shapes:
+        raise ConfigError("shapes: give at least one shape")
+    cyc = [shapes[k % len(shapes)] for k in range(n)]
+    return [cyc[k] for k in rng.permutation(n)]
+
+
+def _validated(cfg: ScenarioConfig, family: str) -> ScenarioConfig:
+    try:
+        validate_scenario(cfg)
+    except ConfigError as exc:  # a parameter choice too tight for the safety distances
+        raise ConfigError(f"{family}: {exc}; increase the spacing") from None
+    return cfg
+
+
+def grid_crossing(
+    seed: int | np.random.Generator,
+    n_formations: int,
+    *,
+    spacing: float = 4.5,
+    shapes: Sequence[str] = _SHAPES,
+    obstacle_density: float = 0.5,
+    jitter: float = 0.25,
+    margin: float = 2.0,
+    base: ScenarioConfig | None = None,
+) -> ScenarioConfig:
+    """Formations on a grid whose paths cross quad by quad, at constant density.
+
+    Parameters
+    ----------
+    seed : int or numpy Generator
+    n_formations : int
+        Formations, placed row by row on a ``ceil(sqrt(M))``-wide grid (rounded up to even
+        dimensions, so every cell has its diagonal partner inside the workspace).
+    spacing : float
+        Distance between neighbouring grid cells, metres (fixes the density).
+    shapes : sequence of str
+        Cycled over the formations (shuffled by the seed); the default shapes (3, 4 and 5
+        robots) give exactly ``4 M`` robots when ``M`` is a multiple of 3.
+    obstacle_density : float
+        Probability, in [0, 1], that an interior quad corner holds an obstacle (radius 0.4-0.8 m).
+    jitter : float
+        Uniform perturbation of every start and goal, metres.
+    margin : float
+        Free border around the grid, metres.
+    base : ScenarioConfig, optional
+        Supplies the scenario, robots and safety sections (default: the paper's values).
+    """
+    if n_formations < 1:
+        raise ConfigError(f"n_formations: expected a positive integer, got {n_formations}")
+    if not 0.0 <= obstacle_density <= 1.0:
+        raise ConfigError(f"obstacle_density: must be in [0, 1], got {obstacle_density}")
+    rng = _rng(seed)
+    base = base or ScenarioConfig()
+    cols = math.ceil(math.sqrt(n_formations))
+    rows = math.ceil(n_formations / cols)
+    cols, rows = cols + cols % 2, rows + rows % 2
+    cells = [(r, c) for r in range(rows) for c in range(cols)][:n_formations]
+    kinds = _shapes(rng, n_formations, shapes)
+    x0, y0 = -(cols - 1) * spacing / 2, -(rows - 1) * spacing / 2
+
+    def at(r: float, c: float) -> np.ndarray:
+        return np.array([x0 + c * spacing, y0 + r * spacing]) + rng.uniform(-jitter, jitter, 2)
+
+    specs = []
+    for (r, c), shape in zip(cells, kinds):
+        s, g = at(r, c), at(r ^ 1, c ^ 1)
+        specs.append(FormationSpec(start=(float(s[0]), float(s[1])), goal=(float(g[0]), float(g[1])), shape=shape))
+    obstacles = []
+    for a in range(rows // 2 - 1):
+        for b in range(cols // 2 - 1):
+            if rng.uniform() < obstacle_density:
+                o = at(2 * a + 1.5, 2 * b + 1.5)
+                obstacles.append(ObstacleSpec(center=(float(o[0]), float(o[1])), radius=float(rng.uniform(0.4, 0.8))))
+    half_x, half_y = (cols - 1) * spacing / 2 + margin, (rows - 1) * spacing / 2 + margin
+    scen = replace(base.scenario, name=f"grid-crossing-{n_formations}", workspace=(-half_x, half_x, -half_y, half_y))
+    cfg = replace(base, scenario=scen, formations=tuple(specs), obstacles=tuple(obstacles))
+    return _validated(cfg, "grid_crossing")
+
+
+def ring(
+    seed: int | np.random.Generator,
+    k: int,
+    *,
+    spacing: float = 4.0,
+    min_radius: float = 7.0,
+    shapes: Sequence[str] = _SHAPES,
+    n_obstacles: int = 3,
+    jitter: float = 0.05,
+    margin: float = 2.5,
+    base: ScenarioConfig | None = None,
+    max_tries: int = 1000,
+) -> ScenarioConfig:
+    """``k`` formations on a ring, each bound for the antipodal point; a few obstacles inside.
+
+    Parameters
+    ----------
+    seed : int or numpy Generator
+    k : int
+        Formations.
+    spacing : float
+        Arc length between neighbouring starts, metres (the radius is
+        ``max(min_radius, k spacing / 2 pi)``).
+    min_radius : float
+        Smallest ring radius, metres.
+    shapes : sequence of str
+        Cycled over the formations, shuffled by the seed.
+    n_obstacles : int
+        Obstacles (radius 0.5-1.0 m) drawn inside half the ring radius, off the centre.
+    jitter : float
+        Uniform perturbation of every start angle and goal angle, radians.
+    margin : float
+        Free border around the ring, metres.
+    base : ScenarioConfig, optional
+    max_tries : int
+        Rejection-sampling budget for the obstacles.
+    """
+    if k < 1:
+        raise ConfigError(f"k: expected a positive integer, got {k}")
+    rng = _rng(seed)
+    base = base or ScenarioConfig()
+    radius = max(min_radius, k * spacing / (2 * math.pi))
+    kinds = _shapes(rng, k, shapes)
+    specs = []
+    for m, shape in enumerate(kinds):
+        a = 2 * math.pi * m / k + rng.uniform(-jitter, jitter)
+        g = a + math.pi + rng.uniform(-jitter, jitter)
+        specs.append(FormationSpec(start=(radius * math.cos(a), radius * math.sin(a)),
+                                   goal=(radius * math.cos(g), radius * math.sin(g)), shape=shape))
+    obstacles: list[ObstacleSpec] = []
+    for _ in range(max_tries):
+        if len(obstacles) == n_obstacles:
+            break
+        rad = float(rng.uniform(0.5, 1.0))
+        c = rng.uniform(-0.5 * radius, 0.5 * radius, 2)
+        if np.linalg.norm(c) < 1.5 or any(math.dist(c, o.center) < rad + o.radius + 2.0 for o in obstacles):
+            continue
+        obstacles.append(ObstacleSpec(center=(float(c[0]), float(c[1])), radius=rad))
+    else:
+        raise ConfigError(f"ring: could not place {n_obstacles} obstacles in {max_tries} tries")
+    half = radius + margin
+    scen = replace(base.scenario, name=f"ring-{k}", workspace=(-half, half, -half, half))
+    cfg = replace(base, scenario=scen, formations=tuple(specs), obstacles=tuple(obstacles))
+    return _validated(cfg, "ring")
+
+
+#: Family name -> generator ``(seed, size, **options) -> ScenarioConfig``.
+FAMILIES: dict[str, Callable[..., ScenarioConfig]] = {"grid-crossing": grid_crossing, "ring": ring}
+
+
+def make_family(name: str, seed: int | np.random.Generator, size: int, **options) -> ScenarioConfig:
+    """The scenario of family ``name`` (a key of `FAMILIES`) for ``seed`` and ``size`` formations."""
+    try:
+        gen = FAMILIES[name]
+    except KeyError:
+        raise ConfigError(f"family: unknown {name!r}; known: {', '.join(FAMILIES)}") from None
+    return gen(seed, size, **options)
