@@ -15,7 +15,7 @@ Order of attempts, per environment (never the unfiltered proposal):
 2. *hard QP* through the chosen qpsolvers backend (rows that hold for every ``v`` in the
    box are dropped first: exactly redundant), warm-started from the last step where the
    backend uses it, and re-checked here to 1e-6 independently of the backend;
-3. *relaxed QP, by priority* (`_relaxed`): hard rows are the CBF rows of the barriers that hold
+3. *relaxed QP, by priority* (`formctl.safety.fallback.relaxed_speeds`): hard rows are the CBF rows of the barriers that hold
    now and, for every barrier already violated, ``A v >= 0`` (its tangent bound: it ends no lower
    than braking would leave it); together they imply "no new physical contact" (robot pairs
    ``>= d_min``, bodies outside obstacles, inside the workspace), see `_contact_rows`. Only the
@@ -54,6 +54,18 @@ from formctl.safety.barriers import (
     central_pattern,
     decentral_rows,
 )
+from formctl.safety.blocks import solve_blocks
+from formctl.safety.fallback import (
+    TOL,
+    _box,
+    _contact_blend,
+    _contact_rows,
+    _interval,
+    _relaxed_1d,
+    central_kinds,
+    relaxed_speeds,
+    row_violation,
+)
 from formctl.safety.solvers import PERSISTENT, PersistentOsqp, check_solver, solve_qp
 from formctl.world import World
 
@@ -65,18 +77,6 @@ __all__ = [
     "row_violation",
     "steer_blocked",
 ]
-
-#: Row check tolerance, metres (rows are in metres of next-step barrier).
-TOL = 1e-6
-
-
-def row_violation(A: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Shortfall ``max(0, b - A v)`` of every row, metres.
-
-    ``A (..., R, N)``, ``b (..., R)``, ``v (..., N)``; masked rows (``b = -inf``) give 0.
-    """
-    return np.maximum(b - np.einsum("...rn,...n->...r", A, v), 0.0)
-
 
 def _as_real(array: Any, name: str) -> np.ndarray:
     arr = np.asarray(array)
@@ -100,16 +100,6 @@ def _check_inputs(poses: Any, controls: Any, world: World) -> tuple[np.ndarray, 
     check_finite(poses, "filter: poses")
     check_finite(controls, "filter: controls")
     return poses, controls
-
-
-def _box_needed(A: np.ndarray, b: np.ndarray, v_max: float) -> np.ndarray:
-    """Rows not implied by the box ``|v| <= v_max`` (``min_box A v = -v_max sum |A| < b``)."""
-    return -v_max * np.abs(A).sum(-1) < b
-
-
-def _box(n: int, vmax: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Identity cost and speed bounds of an n-robot QP (fresh arrays: some backends need writable ones)."""
-    return np.eye(n), np.full(n, -vmax), np.full(n, vmax)
 
 
 def _kernel_constants(world: World, params: BarrierParams) -> tuple:
@@ -143,53 +133,6 @@ def _central_kernel_rows(
     return A, h, needed, margin
 
 
-def _violated(rows_h: np.ndarray) -> np.ndarray:
-    """Rows already violated at the current state (they may take slack)."""
-    return rows_h < 0.0
-
-
-#: Relaxation order of the violated margin rows, by barrier kind (0 robot pair, 1 obstacle,
-#: 2 formation pair, 3 workspace): the first class gets the least slack.
-PRIORITY: tuple[tuple[int, ...], ...] = ((1, 3), (0,), (2,))
-
-
-def _central_kinds(world: World, params: BarrierParams) -> np.ndarray:
-    """Barrier kind ``(R,)`` of every row of `central_rows` (and of the kernel, same order)."""
-    n, m, nl = world.n_robots, world.formations.n_formations, world.obstacles.shape[1]
-    parts = [np.zeros(n * (n - 1) // 2), np.ones(n * nl), np.full(m * (m - 1) // 2, 2)]
-    if params.workspace:
-        parts.append(np.full(4 * n, 3))
-    return np.concatenate(parts).astype(np.int64)
-
-
-def _contact_rows(h: np.ndarray, kind: np.ndarray, world: World, params: BarrierParams,
-                  share: np.ndarray | float = 1.0) -> np.ndarray:
-    """Right-hand sides ``b_c`` of the "no new physical contact" rows ``A v >= b_c`` (same ``A``).
-
-    A contact clearance is the barrier plus a constant (``h + buffer`` for a robot pair, centres
-    ``>= d_min``; ``h + d_safe + buffer - robot_radius`` for a body and an obstacle; ``h`` itself for
-    the workspace, whose margin is the body), so its tangent row has the barrier's ``A`` and
-    ``b_c = -share * max(clearance, 0)`` (an existing contact may not deepen). Formation pairs have
-    no contact (``-inf``). The hard rows of the fallback imply these whenever the offsets are
-    >= 0; they are checked, and enforced exactly, on every fallback answer.
-    """
-    off = np.array([params.buffer, world.d_safe + params.buffer - world.robot_radius, np.nan, 0.0])[kind]
-    clear = h + off
-    return np.where(kind == 2, -np.inf, -share * np.maximum(clear, 0.0))
-
-
-def _contact_blend(lhs: np.ndarray, bc: np.ndarray) -> np.ndarray:
-    """Largest ``t`` in [0, 1] per leading index with ``t lhs_r >= bc_r`` for every row ``r``.
-
-    ``lhs (..., R)`` is ``A v`` of a candidate, ``bc (..., R) <= 0`` (braking, ``t = 0``, meets every
-    row); the rows are linear, so ``t v`` is the certified blend of ``v`` and braking."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(lhs < bc, bc / np.where(lhs < 0.0, lhs, -1.0), 1.0)
-    t = np.clip(t, 0.0, 1.0).min(-1, initial=1.0)
-    t = np.where(t < 1.0, t * (1.0 - 1e-15), 1.0)  # bc / lhs may round a hair above the exact root
-    return np.where((t[..., None] * lhs < bc).any(-1), 0.0, t)
-
-
 def _certified_controls(
     poses: np.ndarray, controls: np.ndarray, v_prop: np.ndarray, v_safe: np.ndarray, world: World,
     params: BarrierParams, steer: bool,
@@ -220,6 +163,11 @@ class CentralCbfFilter:
     steer : bool
         Turn robots the filter has slowed along the blocking barrier (`steer_blocked`);
         ``False`` gives the plain minimally invasive filter (heading rate only clipped).
+    block_above : int
+        Worlds with at least this many robots are solved block by block (`formctl.safety.blocks`:
+        rows only for pairs within reach, one small QP per interacting crowd, linear cost); smaller
+        ones keep the single QP per environment, which is already fast there and reproduces the
+        recorded rollouts bit for bit. ``0`` always splits.
 
     State between calls: the last certified speeds (``_warm``, the warm start of the backends
     that use one; rebuilt when the batch shape changes) and, for ``osqp-persistent``, one OSQP
@@ -232,6 +180,7 @@ class CentralCbfFilter:
     params: BarrierParams = field(default_factory=BarrierParams)
     slack_penalty: float = 1e6
     steer: bool = True
+    block_above: int = 32
     name: str = "central"
     qp_seconds: float = field(default=0.0, init=False, repr=False)
     _warm: np.ndarray | None = field(default=None, init=False, repr=False)
@@ -244,12 +193,21 @@ class CentralCbfFilter:
         bsz, n = controls.shape[:2]
         vmax = world.v_max
         v = np.clip(controls[..., V], -vmax, vmax)
+        if self._warm is None or self._warm.shape != v.shape:
+            self._warm = np.zeros_like(v)
+        if n >= self.block_above:
+            ans = solve_blocks(poses, v, world, self.params, self.solver, self.slack_penalty, self._warm)
+            self.qp_seconds += ans.seconds
+            self._warm = ans.out
+            return FilterResult(
+                controls=_certified_controls(poses, controls, v, ans.out, world, self.params, self.steer),
+                solved=ans.solved, fallback=~ans.solved, slack=ans.slack, active=ans.active,
+                solve_time=time.perf_counter() - t0,
+            )
         A, h, needed, margin = _central_kernel_rows(poses, v, world, self.params)
         b = -self.params.gamma * h
         out = v.copy()
         solved = margin.min(-1, initial=0.0) >= 0.0
-        if self._warm is None or self._warm.shape != v.shape:
-            self._warm = np.zeros_like(v)
         eye, lb, ub = _box(n, vmax)
         touched = np.flatnonzero(~solved)
         slack = np.zeros(bsz)
@@ -267,7 +225,9 @@ class CentralCbfFilter:
                 if m_e.min() >= -TOL:
                     out[e], solved[e], margin[e] = x, True, m_e
                     continue
-            out[e] = self._relaxed(Ae, be, h[e], v[e], world)
+            out[e], sec = relaxed_speeds(Ae, be, h[e], v[e], central_kinds(world, self.params), world, self.params,
+                                         self.solver, self.slack_penalty)
+            self.qp_seconds += sec
             margin[e] = Ae @ out[e] - be
             slack[e] = np.maximum(-margin[e], 0.0).sum()
         self._warm = out  # a fresh array every call
@@ -292,52 +252,6 @@ class CentralCbfFilter:
         """Forget the warm start and the persistent OSQP workspaces (start of a new run)."""
         self._warm = None
         self._persistent = None
-
-    def _relaxed(self, A: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, world: World) -> np.ndarray:
-        """The fallback for one environment whose hard QP failed; returns ``v (N,)``, never worse than braking.
-
-        Hard rows: ``A v >= min(b, 0)``, i.e. the CBF row of every barrier that holds now and
-        ``A v >= 0`` (not lower than braking leaves it) for every violated one; braking meets them,
-        and they imply every contact row (`_contact_rows`). The violated rows ``A v >= b`` are
-        relaxed class by class in `PRIORITY` order with one shared slack each (penalty
-        ``slack_penalty``); a class's measured worst shortfall is then fixed for the classes after
-        it. Each backend answer is re-checked against the hard rows (1e-6) and finally blended
-        with braking until every contact row holds exactly; a failed first stage brakes, a failed
-        later stage keeps the last certified stage.
-        """
-        n, vmax = len(v), world.v_max
-        kind = _central_kinds(world, self.params)
-        soft = _violated(h)
-        hard_b = np.minimum(b, 0.0)
-        hard = _box_needed(A, hard_b, vmax)
-        backend = "osqp" if self.solver in PERSISTENT else self.solver
-        G_fix, h_fix = [-A[hard]], [-hard_b[hard]]
-        best = np.zeros(n)
-        for cls in PRIORITY:
-            rows = soft & np.isin(kind, cls)
-            if not rows.any():
-                continue
-            k_hard = sum(len(g) for g in G_fix)
-            G = np.vstack([np.hstack([np.vstack(G_fix), np.zeros((k_hard, 1))]),
-                           np.hstack([-A[rows], -np.ones((int(rows.sum()), 1))])])
-            hv = np.concatenate(h_fix + [-b[rows]])
-            P = np.diag(np.r_[np.ones(n), self.slack_penalty])
-            smax = float(b[rows].max()) + 1.0
-            res = solve_qp(backend, P, np.r_[-v, 0.0], G, hv, np.r_[np.full(n, -vmax), 0.0],
-                           np.r_[np.full(n, vmax), smax])
-            self.qp_seconds += res.seconds
-            if not res.found:
-                break
-            x = np.clip(res.x[:n], -vmax, vmax)
-            if row_violation(A, hard_b, x).max(initial=0.0) > TOL:
-                break  # re-checked here: the hard rows (not worse than braking) must hold
-            best = x
-            short = row_violation(A[rows], b[rows], x).max()
-            G_fix.append(-A[rows])
-            h_fix.append(-(b[rows] - short - 1e-9))
-        bc = _contact_rows(h, kind, world, self.params)
-        return _contact_blend(A @ best, bc) * best
-
 
 @dataclass
 class DecentralCbfFilter:
@@ -502,49 +416,6 @@ def steer_blocked(
     return out
 
 
-def _interval(A: np.ndarray, b: np.ndarray, vmax: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Feasible interval ``[lo, hi]`` of ``a_k v >= b_k`` within ``|v| <= vmax`` per robot.
-
-    Also returns whether a row with ``a_k = 0`` and ``b_k > 0`` makes the robot infeasible.
-    ``A, b`` are ``(..., R)``; outputs are ``(...)``.
-    """
-    pos, neg = A > 0.0, A < 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = b / A
-    lo = np.maximum(np.where(pos, ratio, -np.inf).max(-1), -vmax)
-    hi = np.minimum(np.where(neg, ratio, np.inf).min(-1), vmax)
-    zero_bad = (~pos & ~neg & (b > TOL)).any(-1)
-    return lo, hi, zero_bad
-
-
-def _relaxed_1d(A: np.ndarray, b: np.ndarray, h: np.ndarray, kind: np.ndarray, v: np.ndarray,
-                vmax: float) -> np.ndarray:
-    """Exact fallback for single robots ``(K, R)`` (`CentralCbfFilter._relaxed` in one variable).
-
-    Hard: rows satisfied now, and ``a v >= 0`` for every violated row (not worse than braking);
-    then, class by class in `PRIORITY` order, the worst shortfall of the violated rows of the class
-    is minimised (the limit of an infinite slack penalty), ties broken toward the proposal
-    ``v (K,)``. The optimum lies among the interval ends, 0, ``v``, each violated row's zero
-    crossing and each pair's crossing, so those candidates are compared exactly.
-    """
-    soft = (h < 0.0) & np.isfinite(b)
-    lo, hi, _ = _interval(A, np.where(soft, 0.0, b), vmax)  # braking (0) lies in [lo, hi]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cross = np.where(soft & (A != 0), b / A, 0.0)
-        da = A[:, :, None] - A[:, None, :]
-        pair = np.where(soft[:, :, None] & soft[:, None, :] & (da != 0), (b[:, :, None] - b[:, None, :]) / da, 0.0)
-    cand = np.concatenate([lo[:, None], hi[:, None], np.zeros((len(v), 1)), v[:, None], cross,
-                           pair.reshape(len(v), -1)], axis=1)
-    cand = np.clip(cand, lo[:, None], hi[:, None])
-    short = np.where(soft[:, None, :], b[:, None, :] - A[:, None, :] * cand[:, :, None], 0.0).clip(min=0.0)
-    ok = np.ones(cand.shape, dtype=bool)
-    for cls in PRIORITY:
-        s = np.where(ok, np.where(np.isin(kind, cls), short, 0.0).max(-1), np.inf)
-        ok &= s <= s.min(-1, keepdims=True) + 1e-12
-    score = np.where(ok, np.abs(cand - v[:, None]), np.inf)
-    return cand[np.arange(len(v)), score.argmin(-1)]
-
-
 _PARAM_KEYS = {f.name for f in fields(BarrierParams)}
 
 
@@ -567,7 +438,8 @@ def make_central_filter(solver: str | None = None, **options: Any) -> CentralCbf
     solver : str, optional
         qpsolvers backend (default `formctl.safety.solvers.DEFAULT_SOLVER`).
     **options
-        ``gamma``, ``buffer``, ``workspace`` (`BarrierParams`), ``slack_penalty`` and ``steer``.
+        ``gamma``, ``buffer``, ``workspace`` (`BarrierParams`), ``slack_penalty``, ``steer`` and
+        ``block_above`` (robots from which the QP is split into interaction blocks).
 
     Raises
     ------
@@ -576,7 +448,7 @@ def make_central_filter(solver: str | None = None, **options: Any) -> CentralCbf
     ConfigError
         For an unknown option or an invalid value.
     """
-    params, own = _split_options(options, {"slack_penalty", "steer"}, "central filter")
+    params, own = _split_options(options, {"slack_penalty", "steer", "block_above"}, "central filter")
     return CentralCbfFilter(solver=check_solver(solver), params=params, **own)
 
 
