@@ -29,6 +29,7 @@ import numpy as np
 from scipy.sparse.csgraph import shortest_path
 
 from formctl.dynamics import THETA, check_poses, wrap_angle
+from formctl.guidance._vs_kernels import segment_clear_kernel
 from formctl.guidance.design import TrackingDesign
 from formctl.kabsch import KabschFit, kabsch_align
 from formctl.world import World
@@ -148,7 +149,10 @@ def inflated_radii(world: World, margin: float) -> np.ndarray:
 
 
 def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """``(P, P)`` bool: segment ``a_i -> b_j`` keeps every circle's centre at least its radius away."""
+    """``(P, P)`` bool: segment ``a_i -> b_j`` keeps every circle's centre at least its radius away.
+
+    The dense numpy reference (``(P, P, L, 2)`` temporaries); the planner uses `segment_clear`,
+    which computes the same booleans compiled, with culling."""
     d = b[None, :, :] - a[:, None, :]
     ll = (d**2).sum(-1)
     rel = centres[None, None, :, :] - a[:, None, None, :]
@@ -158,22 +162,56 @@ def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.
     return (dist >= radii).all(-1)
 
 
+def segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """`_segment_clear` compiled: the same ``(len(a), len(b))`` booleans, the same arithmetic, but a
+    circle is only tested against a segment whose bounding box it reaches (others are clear of
+    it by more than 1e-6 m), so no ``(P, P, L, 2)`` temporaries."""
+    out = np.empty((len(a), len(b)), dtype=np.bool_)
+    segment_clear_kernel(np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b, dtype=float),
+                         np.ascontiguousarray(centres, dtype=float), np.ascontiguousarray(radii, dtype=float), out)
+    return out
+
+
 def _plan_one(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: np.ndarray, box: np.ndarray,
-              sides: int) -> np.ndarray:
-    """Shortest visibility-graph path ``(W, 2)`` from ``start`` to ``goal`` around circles."""
+              sides: int, cache: dict | None = None, clear_fn=None) -> np.ndarray:
+    """Shortest visibility-graph path ``(W, 2)`` from ``start`` to ``goal`` around circles.
+
+    The obstacle vertices and their mutual visibility depend only on the (possibly shrunk) radii
+    and the box, so formations of the same size in one environment share them through
+    ``cache``; only the start's and the goal's edges are tested per formation. ``clear_fn`` is
+    `segment_clear` (default) or the dense reference `_segment_clear` (same booleans).
+    """
+    clear_fn = segment_clear if clear_fn is None else clear_fn
     # A start or goal inside an inflated circle shrinks that circle so the search still runs.
     radii = np.minimum(radii, np.linalg.norm(centres - start, axis=1) - 1e-3)
     radii = np.minimum(radii, np.linalg.norm(centres - goal, axis=1) - 1e-3)
     radii = np.maximum(radii, 0.0)
-    ang = 2 * np.pi * np.arange(sides) / sides
-    ring = np.stack([np.cos(ang), np.sin(ang)], -1)
-    # Vertices of a circumscribed polygon: edges between neighbours stay outside the circle.
-    verts = (centres[:, None, :] + (radii / np.cos(np.pi / sides) * 1.001)[:, None, None] * ring[None]).reshape(-1, 2)
-    inside = (np.linalg.norm(verts[:, None] - centres[None], axis=-1) < radii[None]).any(-1)
-    out = (verts[:, 0] < box[0]) | (verts[:, 0] > box[1]) | (verts[:, 1] < box[2]) | (verts[:, 1] > box[3])
-    pts = np.concatenate([start[None], goal[None], verts[~(inside | out)]])
-    clear = _segment_clear(pts, pts, centres, radii * (1 - 1e-6))
-    length = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    key = (radii.tobytes(), box.tobytes())
+    if cache is not None and key in cache:
+        verts, vv_clear, vv_len = cache[key]
+    else:
+        ang = 2 * np.pi * np.arange(sides) / sides
+        ring = np.stack([np.cos(ang), np.sin(ang)], -1)
+        # Vertices of a circumscribed polygon: edges between neighbours stay outside the circle.
+        verts = (centres[:, None, :] + (radii / np.cos(np.pi / sides) * 1.001)[:, None, None] * ring[None]).reshape(-1, 2)
+        inside = (np.linalg.norm(verts[:, None] - centres[None], axis=-1) < radii[None]).any(-1)
+        out = (verts[:, 0] < box[0]) | (verts[:, 0] > box[1]) | (verts[:, 1] < box[2]) | (verts[:, 1] > box[3])
+        verts = verts[~(inside | out)]
+        vv_clear = clear_fn(verts, verts, centres, radii * (1 - 1e-6))
+        vv_len = np.linalg.norm(verts[:, None] - verts[None], axis=-1)
+        if cache is not None:
+            cache[key] = (verts, vv_clear, vv_len)
+    ends = np.stack([start, goal])
+    pts = np.concatenate([ends, verts])
+    p = len(pts)
+    clear = np.empty((p, p), dtype=bool)
+    length = np.empty((p, p))
+    clear[:2] = clear_fn(ends, pts, centres, radii * (1 - 1e-6))
+    clear[2:, :2] = clear_fn(verts, ends, centres, radii * (1 - 1e-6))
+    clear[2:, 2:] = vv_clear
+    length[:2] = np.linalg.norm(ends[:, None] - pts[None], axis=-1)
+    length[2:, :2] = np.linalg.norm(verts[:, None] - ends[None], axis=-1)
+    length[2:, 2:] = vv_len
     graph = np.where(clear, length, 0.0)
     dist, pred = shortest_path(graph, method="D", directed=False, indices=0, return_predecessors=True)
     if not np.isfinite(dist[1]):
@@ -185,7 +223,7 @@ def _plan_one(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: n
     return pts[order[::-1]]
 
 
-def plan_paths(world: World, start: np.ndarray, margin: float = 0.35, sides: int = 16) -> np.ndarray:
+def plan_paths(world: World, start: np.ndarray, margin: float = 0.35, sides: int = 16, dense: bool = False) -> np.ndarray:
     """Plan every formation's centroid path around the inflated obstacles.
 
     Parameters
@@ -197,6 +235,9 @@ def plan_paths(world: World, start: np.ndarray, margin: float = 0.35, sides: int
         Clearance beyond formation radius + d_safe, m.
     sides : int
         Vertices of the polygon around each obstacle.
+    dense : bool
+        Use the dense reference visibility test (`_segment_clear`) and no sharing between
+        formations (the planner before culling; the same paths, for benchmarks and tests).
 
     Returns
     -------
@@ -209,10 +250,12 @@ def plan_paths(world: World, start: np.ndarray, margin: float = 0.35, sides: int
     paths = []
     for b in range(world.batch):  # one small graph search per environment and formation
         row = []
+        cache: dict | None = None if dense else {}
         for m in range(world.formations.n_formations):
             pad = rho[m] + 0.2
             box = np.array([xmin + pad, xmax - pad, ymin + pad, ymax - pad])
-            row.append(_plan_one(start[b, m], world.goals[b, m], world.obstacles[b, :, :2], radii[b, m], box, sides))
+            row.append(_plan_one(start[b, m], world.goals[b, m], world.obstacles[b, :, :2], radii[b, m], box, sides,
+                                 cache, _segment_clear if dense else segment_clear))
         paths.append(row)
     w = max(len(p) for row in paths for p in row)
     out = np.empty((world.batch, world.formations.n_formations, w, 2))
