@@ -21,6 +21,7 @@ from dataclasses import replace
 import numpy as np
 
 from formctl.errors import ConfigError
+from formctl.formations import template
 from formctl.scenario import FormationSpec, ObstacleSpec, ScenarioConfig, validate_scenario
 
 __all__ = ["FAMILIES", "grid_crossing", "ring", "make_family"]
@@ -121,7 +122,7 @@ def ring(
     min_radius: float = 7.0,
     shapes: Sequence[str] = _SHAPES,
     n_obstacles: int = 3,
-    jitter: float = 0.05,
+    jitter: float = 0.2,
     margin: float = 2.5,
     base: ScenarioConfig | None = None,
     max_tries: int = 1000,
@@ -141,9 +142,10 @@ def ring(
     shapes : sequence of str
         Cycled over the formations, shuffled by the seed.
     n_obstacles : int
-        Obstacles (radius 0.5-1.0 m) drawn inside half the ring radius, off the centre.
+        Obstacles (radius 0.5-1.0 m) drawn inside half the ring radius, off the centre and
+        clear of every start and goal.
     jitter : float
-        Uniform perturbation of every start angle and goal angle, radians.
+        Uniform perturbation of every start and goal along the ring, metres of arc.
     margin : float
         Free border around the ring, metres.
     base : ScenarioConfig, optional
@@ -156,22 +158,24 @@ def ring(
     base = base or ScenarioConfig()
     radius = max(min_radius, k * spacing / (2 * math.pi))
     kinds = _shapes(rng, k, shapes)
+    rho = max(float(np.linalg.norm(template(sh), axis=1).max()) for sh in set(kinds))
     specs = []
     for m, shape in enumerate(kinds):
-        a = 2 * math.pi * m / k + rng.uniform(-jitter, jitter)
-        g = a + math.pi + rng.uniform(-jitter, jitter)
+        a = 2 * math.pi * m / k + rng.uniform(-jitter, jitter) / radius
+        g = a + math.pi + rng.uniform(-jitter, jitter) / radius
         specs.append(FormationSpec(start=(radius * math.cos(a), radius * math.sin(a)),
                                    goal=(radius * math.cos(g), radius * math.sin(g)), shape=shape))
     obstacles: list[ObstacleSpec] = []
     for _ in range(max_tries):
-        if len(obstacles) == n_obstacles:
+        if len(obstacles) >= n_obstacles:
             break
         rad = float(rng.uniform(0.5, 1.0))
         c = rng.uniform(-0.5 * radius, 0.5 * radius, 2)
-        if np.linalg.norm(c) < 1.5 or any(math.dist(c, o.center) < rad + o.radius + 2.0 for o in obstacles):
+        clear_of_ring = np.linalg.norm(c) + rad + rho + base.safety.d_safe + 0.5 < radius
+        if not clear_of_ring or np.linalg.norm(c) < 1.5 or any(math.dist(c, o.center) < rad + o.radius + 2.0 for o in obstacles):
             continue
         obstacles.append(ObstacleSpec(center=(float(c[0]), float(c[1])), radius=rad))
-    else:
+    if len(obstacles) < n_obstacles:
         raise ConfigError(f"ring: could not place {n_obstacles} obstacles in {max_tries} tries")
     half = radius + margin
     scen = replace(base.scenario, name=f"ring-{k}", workspace=(-half, half, -half, half))
