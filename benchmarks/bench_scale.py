@@ -83,6 +83,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--dense-steps", type=int, default=40)
     ap.add_argument("--reset", type=int, nargs="*", default=[12, 24, 48, 96])
+    ap.add_argument("--rollout", type=int, default=1024, help="batch of the filtered-rollout comparison (0: skip)")
     ap.add_argument("--plot", default=None)
     args = ap.parse_args()
     make_central_filter()  # compile the kernels before timing
@@ -114,12 +115,52 @@ def main() -> None:
         slope_d = np.polyfit(np.log(ns), np.log([r[4] for r in rows]), 1)[0]
         print(f"fitted exponent of the mean filter time in N: shipped {slope:.2f}, dense {slope_d:.2f}")
     resets = reset_times(args.reset, args.repeat) if args.reset else []
+    if args.rollout:
+        filtered_rollout(args.rollout, args.repeat)
     if args.plot:
         plot(rows, resets, args.plot)
 
 
+def filtered_rollout(batch: int, repeat: int, steps: int = 50) -> None:
+    """Paper guidance at ``batch`` random worlds: unfiltered (Kabsch state projection) against the
+    central filter + safe-state projection, same run; and the safe fraction compiled vs numpy."""
+    from formctl.generators import random_scenario
+    from formctl.safety.barriers import BarrierParams
+    from formctl.safety.projection import safe_step_fraction
+
+    world = build_world([random_scenario(s % 64) for s in range(batch)])
+    best = {}
+    for name, spec in (("unfiltered", PipelineSpec()), ("filtered", PipelineSpec(filter="central", projection="safe-state"))):
+        pipe = build_pipeline(spec)
+        simulate(world, pipe, horizon=2, record=False)
+        ts = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            simulate(world, pipe, horizon=steps, record=False)
+            ts.append(time.perf_counter() - t)
+        best[name] = min(ts)
+        print(f"rollout B={batch} {name:10s} {best[name]:.3f} s for {steps} steps "
+              f"({batch * world.n_robots * steps / best[name] / 1e6:.2f} M robot-steps/s)", flush=True)
+    print(f"filtered / unfiltered: {best['filtered'] / best['unfiltered']:.2f}x")
+    rng = np.random.default_rng(0)
+    poses = world.start.copy()
+    poses[..., :2] += rng.normal(0.0, 0.3, poses.shape[:2] + (2,))
+    step = rng.normal(0.0, 0.2, poses.shape[:2] + (2,))
+    tc = []
+    for compiled in (True, False):
+        ts = []
+        for _ in range(repeat * 3):
+            t = time.perf_counter()
+            safe_step_fraction(poses, step, world, BarrierParams(), compiled=compiled)
+            ts.append(time.perf_counter() - t)
+        tc.append(min(ts))
+    print(f"safe_step_fraction B={batch}: compiled {tc[0] * 1e3:.2f} ms, numpy reference {tc[1] * 1e3:.2f} ms, "
+          f"ratio {tc[1] / tc[0]:.1f}x")
+
+
 def plot(rows, resets, path: str) -> None:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -131,6 +172,10 @@ def plot(rows, resets, path: str) -> None:
     ax[0].loglog(ns, [r[4] * 1e3 for r in rows], "s-", label="dense baseline, mean")
     ax[0].loglog(ns, rows[0][2] * 1e3 * (ns / ns[0]) ** 1.2, "k--", lw=0.8, label="N^1.2 from N = 12")
     ax[0].axhline(2.0, color="r", lw=0.8, ls=":", label="2 ms")
+    for a in ax:
+        a.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        a.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax[0].set_xticks(ns)
     ax[0].set_xlabel("robots N (constant density)")
     ax[0].set_ylabel("central filter per step, ms")
     ax[0].legend(fontsize=7)
@@ -139,6 +184,7 @@ def plot(rows, resets, path: str) -> None:
         ax[1].loglog(nr, [r[3] for r in resets], "o-", label="culled + shared planner")
         ax[1].loglog(nr, [r[4] for r in resets], "s-", label="dense planner")
         ax[1].axhline(1.0, color="r", lw=0.8, ls=":", label="1 s")
+        ax[1].set_xticks(nr)
         ax[1].set_xlabel("robots N (grid-crossing, obstacle on every quad corner)")
         ax[1].set_ylabel("virtual-structure reset, s")
         ax[1].legend(fontsize=7)

@@ -231,3 +231,53 @@ def culled_rows_kernel(x, y, th, v, obs, group, counts, first, ws, dt, gamma, d_
             comp[b, i] = _find(parent, i)
     row_ptr[k[0]] = k[1]
     return k[0]
+
+
+@njit(cache=True)
+def _limit1(h, slope, share):  # pragma: no cover - compiled
+    """`formctl.safety.projection._limit` of one barrier, the same arithmetic."""
+    room = share * max(h, 0.0)
+    if slope < 0.0:
+        t = room / -slope
+        if np.isnan(t):
+            return 0.0
+        return min(max(t, 0.0), 1.0)
+    return 1.0
+
+
+@njit(cache=True)
+def safe_fraction_kernel(x, y, sx, sy, obs, ws, d_pair, d_obs, r_ws, use_ws, beta):  # pragma: no cover - compiled
+    """`formctl.safety.projection.safe_step_fraction` compiled: ``beta (B, N)`` for the planar steps
+    ``sx, sy (B, N)``. A pair is skipped when half its barrier exceeds the step (its limit is 1)."""
+    nb, n = x.shape
+    nl = obs.shape[1]
+    for b in range(nb):
+        for i in range(n):
+            reach = np.sqrt(sx[b, i] * sx[b, i] + sy[b, i] * sy[b, i]) * (1.0 + 1e-9) + 1e-12
+            bt = 1.0
+            for j in range(n):
+                if j == i:
+                    continue
+                dx = x[b, i] - x[b, j]
+                dy = y[b, i] - y[b, j]
+                d = np.sqrt(dx * dx + dy * dy)
+                hh = d - d_pair
+                if 0.5 * hh > reach:
+                    continue
+                inv = max(d, _EPS)
+                bt = min(bt, _limit1(hh, dx / inv * sx[b, i] + dy / inv * sy[b, i], 0.5))
+            for q in range(nl):
+                dx = x[b, i] - obs[b, q, 0]
+                dy = y[b, i] - obs[b, q, 1]
+                d = np.sqrt(dx * dx + dy * dy)
+                hh = d - obs[b, q, 2] - d_obs
+                if hh > reach:
+                    continue
+                inv = max(d, _EPS)
+                bt = min(bt, _limit1(hh, dx / inv * sx[b, i] + dy / inv * sy[b, i], 1.0))
+            if use_ws:
+                bt = min(bt, _limit1(x[b, i] - ws[0] - r_ws, sx[b, i], 1.0))
+                bt = min(bt, _limit1(ws[1] - r_ws - x[b, i], -sx[b, i], 1.0))
+                bt = min(bt, _limit1(y[b, i] - ws[2] - r_ws, sy[b, i], 1.0))
+                bt = min(bt, _limit1(ws[3] - r_ws - y[b, i], -sy[b, i], 1.0))
+            beta[b, i] = bt

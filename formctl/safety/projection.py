@@ -27,6 +27,7 @@ import numpy as np
 from formctl.dynamics import OMEGA, THETA, V
 from formctl.errors import ConfigError
 from formctl.kabsch import kabsch_align, validate_alpha
+from formctl.safety._block_kernels import safe_fraction_kernel
 from formctl.safety.barriers import BarrierParams, group_barrier, obstacle_barrier, pair_barrier, workspace_barrier
 from formctl.world import World
 
@@ -41,10 +42,25 @@ def _limit(h: np.ndarray, slope: np.ndarray, share: float) -> np.ndarray:
     return np.clip(np.nan_to_num(t, nan=0.0, posinf=1.0), 0.0, 1.0)
 
 
-def safe_step_fraction(poses: np.ndarray, step: np.ndarray, world: World, params: BarrierParams) -> np.ndarray:
+def safe_step_fraction(poses: np.ndarray, step: np.ndarray, world: World, params: BarrierParams,
+                       compiled: bool = True) -> np.ndarray:
     """Per-robot fraction ``beta (B, N)`` of the planar ``step (B, N, 2)`` (m) that keeps every
     robot, obstacle and workspace barrier of ``world`` (margins from ``params``) at
-    ``poses (B, N, 3)`` non-negative, or not more negative than it was."""
+    ``poses (B, N, 3)`` non-negative, or not more negative than it was.
+
+    ``compiled`` runs `formctl.safety._block_kernels.safe_fraction_kernel` (no ``(B, N, N)``
+    temporaries; pairs farther than twice the step are skipped, their limit is 1); ``False``
+    runs the numpy reference below (the same values)."""
+    if compiled:
+        beta = np.empty(poses.shape[:2])
+        safe_fraction_kernel(
+            np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]),
+            np.ascontiguousarray(step[..., 0]), np.ascontiguousarray(step[..., 1]),
+            np.ascontiguousarray(world.obstacles, dtype=float), np.ascontiguousarray(world.workspace, dtype=float),
+            world.d_min + params.buffer, world.d_safe + params.buffer, float(world.robot_radius), params.workspace,
+            beta,
+        )
+        return beta
     hp, gp = pair_barrier(poses, world.d_min + params.buffer)
     beta = _limit(hp, (gp * step[:, :, None, :]).sum(-1), 0.5).min(-1)
     if world.obstacles.shape[1]:
