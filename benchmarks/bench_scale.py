@@ -172,9 +172,6 @@ def plot(rows, resets, path: str) -> None:
     ax[0].loglog(ns, [r[4] * 1e3 for r in rows], "s-", label="dense baseline, mean")
     ax[0].loglog(ns, rows[0][2] * 1e3 * (ns / ns[0]) ** 1.2, "k--", lw=0.8, label="N^1.2 from N = 12")
     ax[0].axhline(2.0, color="r", lw=0.8, ls=":", label="2 ms")
-    for a in ax:
-        a.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-        a.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax[0].set_xticks(ns)
     ax[0].set_xlabel("robots N (constant density)")
     ax[0].set_ylabel("central filter per step, ms")
@@ -188,6 +185,9 @@ def plot(rows, resets, path: str) -> None:
         ax[1].set_xlabel("robots N (grid-crossing, obstacle on every quad corner)")
         ax[1].set_ylabel("virtual-structure reset, s")
         ax[1].legend(fontsize=7)
+    for a in ax:
+        a.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        a.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     print(f"wrote {path}")

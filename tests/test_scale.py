@@ -158,3 +158,16 @@ def test_culled_planner_equals_the_dense_planner(worlds):
         world = build_world(cfgs)
         start = kabsch_align(world.start, world.formations).centroid
         np.testing.assert_array_equal(plan_paths(world, start), plan_paths(world, start, dense=True))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31), spread=st.floats(0.0, 0.6), size=st.floats(0.01, 1.0))
+def test_compiled_safe_fraction_equals_the_numpy_reference(seed, spread, size):
+    from formctl.safety.projection import safe_step_fraction
+
+    world = build_world([paper_scenario()] + [random_scenario(s) for s in range(5)])
+    rng = np.random.default_rng(seed)
+    poses = _perturbed(world, rng, spread)
+    step = rng.normal(0.0, size, poses.shape[:2] + (2,))
+    np.testing.assert_array_equal(safe_step_fraction(poses, step, world, PARAMS),
+                                  safe_step_fraction(poses, step, world, PARAMS, compiled=False))
