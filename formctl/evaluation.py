@@ -27,7 +27,8 @@ __all__ = ["scenario_configs", "noise_rng", "evaluate"]
 
 
 def scenario_configs(source: str, episodes: int, seed: int) -> list[ScenarioConfig]:
-    """One scenario per episode: ``random`` draws ``random_scenario(seed + i)``; anything else repeats one.
+    """One scenario per episode: ``random`` draws ``random_scenario(seed + i)``, ``family:NAME[:SIZE]``
+    draws that family (`formctl.families`) with seed ``seed + i``; anything else repeats one.
 
     ``source`` is a preset name or a TOML path (`load_scenario`), ``episodes`` the count (>= 1)
     and ``seed`` the seed of episode 0.
@@ -36,6 +37,10 @@ def scenario_configs(source: str, episodes: int, seed: int) -> list[ScenarioConf
         raise ConfigError(f"--episodes: must be >= 1, got {episodes}")
     if source == "random":
         return [random_scenario(seed + i) for i in range(episodes)]
+    if source.startswith("family:"):
+        from formctl.families import family_configs
+
+        return family_configs(source, episodes, seed)
     cfg = load_scenario(source)
     return [cfg] * episodes
 

@@ -22,9 +22,10 @@ import numpy as np
 
 from formctl.errors import ConfigError
 from formctl.formations import template
+from formctl.layouts import LAYOUTS
 from formctl.scenario import FormationSpec, ObstacleSpec, ScenarioConfig, validate_scenario
 
-__all__ = ["FAMILIES", "grid_crossing", "ring", "make_family"]
+__all__ = ["FAMILIES", "DEFAULT_SIZES", "grid_crossing", "ring", "make_family", "family_configs"]
 
 _SHAPES = ("triangle", "square", "x")
 
@@ -34,11 +35,14 @@ def _rng(seed: int | np.random.Generator) -> np.random.Generator:
 
 
 def _shapes(rng: np.random.Generator, n: int, shapes: Sequence[str]) -> list[str]:
-    """``n`` shapes cycling through ``shapes`` (so the robot count is exact), in a seeded order."""
+    """``n`` shapes cycling through ``shapes`` (so the robot count is exact).
+
+    The order does not depend on the seed: scenarios of one family and size then share their
+    formation set, so their episodes batch together (`formctl.world.build_world`).
+    """
     if not shapes:
         raise ConfigError("shapes: give at least one shape")
-    cyc = [shapes[k % len(shapes)] for k in range(n)]
-    return [cyc[k] for k in rng.permutation(n)]
+    return [shapes[k % len(shapes)] for k in range(n)]
 
 
 def _validated(cfg: ScenarioConfig, family: str) -> ScenarioConfig:
@@ -74,7 +78,8 @@ def grid_crossing(
         Cycled over the formations (shuffled by the seed); the default shapes (3, 4 and 5
         robots) give exactly ``4 M`` robots when ``M`` is a multiple of 3.
     obstacle_density : float
-        Probability, in [0, 1], that an interior quad corner holds an obstacle (radius 0.4-0.8 m).
+        Fraction, in [0, 1], of the interior quad corners that hold an obstacle (radius 0.4-0.8 m);
+        the count is fixed by the size, the corners drawn by the seed.
     jitter : float
         Uniform perturbation of every start and goal, metres.
     margin : float
@@ -102,12 +107,13 @@ def grid_crossing(
     for (r, c), shape in zip(cells, kinds):
         s, g = at(r, c), at(r ^ 1, c ^ 1)
         specs.append(FormationSpec(start=(float(s[0]), float(s[1])), goal=(float(g[0]), float(g[1])), shape=shape))
+    corners = [(a, b) for a in range(rows // 2 - 1) for b in range(cols // 2 - 1)]
+    chosen = sorted(rng.permutation(len(corners))[: round(obstacle_density * len(corners))])  # a fixed count
     obstacles = []
-    for a in range(rows // 2 - 1):
-        for b in range(cols // 2 - 1):
-            if rng.uniform() < obstacle_density:
-                o = at(2 * a + 1.5, 2 * b + 1.5)
-                obstacles.append(ObstacleSpec(center=(float(o[0]), float(o[1])), radius=float(rng.uniform(0.4, 0.8))))
+    for j in chosen:
+        a, b = corners[j]
+        o = at(2 * a + 1.5, 2 * b + 1.5)
+        obstacles.append(ObstacleSpec(center=(float(o[0]), float(o[1])), radius=float(rng.uniform(0.4, 0.8))))
     half_x, half_y = (cols - 1) * spacing / 2 + margin, (rows - 1) * spacing / 2 + margin
     scen = replace(base.scenario, name=f"grid-crossing-{n_formations}", workspace=(-half_x, half_x, -half_y, half_y))
     cfg = replace(base, scenario=scen, formations=tuple(specs), obstacles=tuple(obstacles))
@@ -166,9 +172,11 @@ def ring(
         specs.append(FormationSpec(start=(radius * math.cos(a), radius * math.sin(a)),
                                    goal=(radius * math.cos(g), radius * math.sin(g)), shape=shape))
     obstacles: list[ObstacleSpec] = []
-    for _ in range(max_tries):
+    for attempt in range(max_tries):
         if len(obstacles) >= n_obstacles:
             break
+        if attempt % 100 == 99:  # greedy placement can corner itself: start the obstacles over
+            obstacles = []
         rad = float(rng.uniform(0.5, 1.0))
         c = rng.uniform(-0.5 * radius, 0.5 * radius, 2)
         clear_of_ring = np.linalg.norm(c) + rad + rho + base.safety.d_safe + 0.5 < radius
@@ -183,14 +191,42 @@ def ring(
     return _validated(cfg, "ring")
 
 
-#: Family name -> generator ``(seed, size, **options) -> ScenarioConfig``.
-FAMILIES: dict[str, Callable[..., ScenarioConfig]] = {"grid-crossing": grid_crossing, "ring": ring}
+#: Family name -> generator ``(seed, size, **options) -> ScenarioConfig``: the scaling families
+#: here and the generalisation layouts of `formctl.layouts` (gap, corridor, swap, clutter, near-wall).
+FAMILIES: dict[str, Callable[..., ScenarioConfig]] = {"grid-crossing": grid_crossing, "ring": ring, **LAYOUTS}
+
+#: Formation count each family uses when none is given (``family:NAME`` as a scenario source).
+DEFAULT_SIZES: dict[str, int] = {"grid-crossing": 16, "ring": 6, "gap": 3, "corridor": 3, "swap": 2, "clutter": 3,
+                                 "near-wall": 3}
 
 
-def make_family(name: str, seed: int | np.random.Generator, size: int, **options) -> ScenarioConfig:
-    """The scenario of family ``name`` (a key of `FAMILIES`) for ``seed`` and ``size`` formations."""
+def make_family(name: str, seed: int | np.random.Generator, size: int | None = None, **options) -> ScenarioConfig:
+    """The scenario of family ``name`` (a key of `FAMILIES`) for ``seed`` and ``size`` formations.
+
+    ``size`` defaults to the family's `DEFAULT_SIZES` entry.
+    """
     try:
         gen = FAMILIES[name]
     except KeyError:
         raise ConfigError(f"family: unknown {name!r}; known: {', '.join(FAMILIES)}") from None
-    return gen(seed, size, **options)
+    return gen(seed, DEFAULT_SIZES[name] if size is None else size, **options)
+
+
+def family_configs(source: str, episodes: int, seed: int) -> list[ScenarioConfig]:
+    """Scenarios of a ``family:NAME[:SIZE]`` source: episode ``i`` draws the family with seed ``seed + i``.
+
+    Raises
+    ------
+    ConfigError
+        For a malformed source, an unknown family or a bad size (the message names it).
+    """
+    parts = source.split(":")
+    if len(parts) not in (2, 3) or parts[0] != "family":
+        raise ConfigError(f"scenario {source!r}: expected family:NAME or family:NAME:SIZE")
+    size = None
+    if len(parts) == 3:
+        try:
+            size = int(parts[2])
+        except ValueError:
+            raise ConfigError(f"scenario {source!r}: the size must be an integer, got {parts[2]!r}") from None
+    return [make_family(parts[1], seed + i, size) for i in range(episodes)]
