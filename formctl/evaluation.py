@@ -6,7 +6,7 @@ The CLI subcommands (`formctl.commands`) and the analysis drivers (`formctl.anal
 
 from __future__ import annotations
 
-import json
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -16,9 +16,10 @@ from tqdm import tqdm
 
 from formctl.errors import ConfigError
 from formctl.generators import random_scenario
-from formctl.io import read_metrics, save_episode, write_metrics
+from formctl.io import save_episode, strict_json, write_metrics
 from formctl.metrics import summarize
 from formctl.pipeline import Pipeline
+from formctl.runfolder import RunFolder, episode_names, fingerprint
 from formctl.scenario import ScenarioConfig, load_scenario
 from formctl.simulator import simulate
 from formctl.world import build_world
@@ -57,12 +58,18 @@ def evaluate(
     progress: bool = True,
     horizon: int | None = None,
     goal_radius: float | None = None,
+    command: str = "evaluate",
+    outputs: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Run one episode per config in chunks, saving `.npz` files and ``metrics.json`` as it goes.
+    """Run one episode per config in chunks, saving each `.npz` file the moment its episode ends.
 
-    Resumable: if ``out`` holds an unfinished run with the same ``meta``, its finished
-    episodes are kept and the rest are run. A finished run in ``out`` with other settings is
-    refused unless ``overwrite``.
+    ``out`` is a run folder formctl owns (`formctl.runfolder.RunFolder`): its ``manifest.json``
+    is written before anything is simulated (so an unwritable folder fails at once) and lists
+    every file of the run. Giving the same run again resumes it: each finished episode file is
+    verified (size, SHA-256, loads) before it counts, a bad one is simulated again, and a
+    finished run just returns its results. A folder holding a run of other settings or of a
+    changed scenario is refused unless ``overwrite`` (which deletes only the files its manifest
+    lists); a folder holding files formctl did not write is always refused.
 
     Parameters
     ----------
@@ -70,60 +77,84 @@ def evaluate(
         One scenario per episode; a chunk must share its formation set (`build_world`).
     pipeline : Pipeline
     seeds : sequence of int
-        Seed of every episode (its disturbance stream, `noise_rng`, and its key when resuming).
+        Seed of every episode (its disturbance stream, `noise_rng`).
     out : Path or None
         Folder for the episode files and ``metrics.json``; None keeps nothing on disk.
     batch : int
-        Environments simulated at once.
+        Environments simulated at once (>= 1); it does not change any episode's numbers.
     meta : dict, optional
-        Extra entries of ``metrics.json`` (``config`` identifies the run when resuming).
+        Extra entries of ``metrics.json``; with the seeds, horizon, goal radius and the
+        scenario fingerprint they are the run's settings.
     overwrite : bool
-        Replace a finished run with other settings in ``out``.
+        Replace a run of other settings in ``out``.
     progress : bool
-        Show a progress bar.
+        Show a progress bar (one tick per finished episode, with an ETA; hidden when stderr
+        is not a terminal).
     horizon : int, optional
         Steps per episode (default: the scenario's).
     goal_radius : float, optional
         Success radius, metres (default: the scenario's).
+    command : str
+        Name of the command that owns ``out`` (recorded in the manifest).
+    outputs : sequence of str
+        Other files the caller will write into ``out`` (listed in the manifest as formctl's).
 
     Returns
     -------
     dict
         The ``metrics.json`` document.
     """
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ConfigError(f"--batch: must be an integer >= 1, got {batch!r}")
+    if len(configs) != len(seeds):
+        raise ConfigError(f"evaluate: {len(configs)} scenarios but {len(seeds)} seeds")
     meta = dict(meta or {})
-    episodes: list[dict[str, Any]] = []
-    mpath = out / "metrics.json" if out is not None else None
-    if mpath is not None and mpath.exists():
-        old = read_metrics(mpath)
-        same = old.get("config") == json.loads(json.dumps(meta.get("config")))
-        if same and not old.get("complete", True):
-            episodes = [e for e in old["episodes"] if (out / e["file"]).exists()]
-        elif not overwrite:
-            raise ConfigError(f"--out: {out} already holds results; pass --overwrite or choose another folder")
-    done = {e["seed"] for e in episodes}
-    todo = [i for i, s in enumerate(seeds) if s not in done]
-    bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc="episodes", unit="ep", disable=not progress)
+    names = episode_names(len(seeds))
+    folder: RunFolder | None = None
+    if out is not None:
+        settings = {"meta": meta, "seeds": [int(s) for s in seeds], "horizon": horizon, "goal_radius": goal_radius}
+        folder = RunFolder(out, command, settings, fingerprint(list(configs)), [*names, "metrics.json", *outputs],
+                           overwrite=overwrite)
+        for line in folder.repaired:
+            print(f"formctl: {out / line.split(' ', 1)[0]} failed verification "
+                  f"({line.split(' ', 1)[1][1:-1]}); simulating it again", file=sys.stderr)
+    names_done = set(folder.done) if folder is not None else set()
+    results: dict[int, dict[str, Any]] = {}
+    for i, name in enumerate(names):
+        if name in names_done and isinstance(folder.done[name].get("metrics"), dict):  # type: ignore[union-attr]
+            results[i] = {"file": name, **folder.done[name]["metrics"]}  # type: ignore[union-attr]
+    todo = [i for i in range(len(seeds)) if i not in results]
+    bar = tqdm(total=len(seeds), initial=len(results), desc="episodes", unit="ep",
+               disable=None if progress else True, mininterval=0.5)
     for start in range(0, len(todo), batch):
         idx = todo[start : start + batch]
         world = build_world([configs[i] for i in idx])
         if goal_radius is not None:
             world = world.with_goal_radius(goal_radius)
         rngs = [noise_rng(seeds[i]) for i in idx]
-        roll = simulate(world, pipeline, rng=rngs, record=out is not None, horizon=horizon)
-        for j, i in enumerate(idx):
-            entry = {"file": f"episode_{i:03d}.npz", "seed": int(seeds[i]), "scenario": configs[i].scenario.name}
-            entry.update(roll.episode(j))
-            if out is not None:
-                k = int(roll.steps[j])
-                save_episode(out / entry["file"], roll.poses[j, : k + 1], roll.controls[j, :k], world, env=j,
-                             alpha=pipeline.alpha, seed=int(seeds[i]))
-            episodes.append(entry)
-        episodes.sort(key=lambda e: e["file"])
-        if mpath is not None:
-            write_metrics(mpath, episodes, {**meta, "complete": len(episodes) == len(seeds)})
-        bar.update(len(idx))
+        saved: set[int] = set()
+
+        def finish(envs: Any, roll: Any, idx: list[int] = idx, world: Any = world, saved: set[int] = saved) -> None:
+            for j in (int(e) for e in envs):
+                i = idx[j]
+                entry = {"file": names[i], "seed": int(seeds[i]), "scenario": configs[i].scenario.name}
+                entry.update(roll.episode(j))
+                entry = strict_json(entry)
+                if folder is not None:
+                    k = int(roll.steps[j])
+                    save_episode(folder.path / names[i], roll.poses[j, : k + 1], roll.controls[j, :k], world, env=j,
+                                 alpha=pipeline.alpha, seed=int(seeds[i]))
+                    folder.finished(names[i], metrics={k2: v for k2, v in entry.items() if k2 != "file"})
+                results[i] = entry
+                saved.add(j)
+                bar.update(1)
+
+        roll = simulate(world, pipeline, rng=rngs, record=out is not None, horizon=horizon, on_finish=finish)
+        finish([j for j in range(len(idx)) if j not in saved], roll)
     bar.close()
-    if mpath is not None:
-        return write_metrics(mpath, episodes, {**meta, "complete": True})
-    return {"episodes": episodes, "summary": summarize(episodes), **meta}
+    episodes = [results[i] for i in range(len(seeds))]
+    if folder is None:
+        return strict_json({"episodes": episodes, "summary": summarize(episodes), **meta})
+    doc = write_metrics(folder.path / "metrics.json", episodes, {**meta, "complete": True})
+    folder.close(complete=True)
+    return doc

@@ -31,6 +31,7 @@ __all__ = [
     "episode_world",
     "write_metrics",
     "read_metrics",
+    "strict_json",
 ]
 
 EPISODE_KEYS = (
@@ -159,18 +160,37 @@ def write_metrics(path: str | Path, episodes: list[dict[str, Any]], extra: dict[
     doc = {"episodes": episodes, "summary": (summarize or default_summarize)(episodes)}
     if extra:
         doc.update(extra)
-    atomic_write_text(path, json.dumps(doc, indent=2, default=_json_default) + "\n")
+    doc = strict_json(doc)
+    atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return doc
 
 
 def read_metrics(path: str | Path) -> dict[str, Any]:
-    """Read the ``metrics.json`` at ``path``."""
-    return json.loads(Path(path).read_text())
+    """Read the ``metrics.json`` at ``path``; a truncated or foreign file is a `ConfigError` naming it."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a readable metrics.json ({exc})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("episodes"), list):
+        raise ConfigError(f"{path}: not a formctl metrics.json (no episode list)")
+    return doc
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
+def strict_json(obj: Any) -> Any:
+    """``obj`` as plain JSON values: numpy scalars and arrays unwrapped, NaN and infinities as None.
+
+    ``json.dumps(strict_json(x), allow_nan=False)`` then always gives standard JSON.
+    """
+    if isinstance(obj, dict):
+        return {str(k): strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return obj.tolist()
+        return strict_json(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if obj is None or isinstance(obj, (str, int, float, bool)):
+        return obj
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

@@ -110,6 +110,7 @@ def simulate(
     weights: RewardWeights | None = None,
     start: np.ndarray | None = None,
     progress: Callable[[int], None] | None = None,
+    on_finish: Callable[[np.ndarray, Rollout], None] | None = None,
 ) -> Rollout:
     """Run ``pipeline`` in every environment of ``world``.
 
@@ -133,6 +134,11 @@ def simulate(
         Start poses (default: ``world.start``).
     progress : callable, optional
         Called with the step index after every step.
+    on_finish : callable, optional
+        Called as ``on_finish(envs, rollout)`` right after the step in which the environments
+        ``envs`` (int array) reached their goals; ``rollout`` holds the state so far (the rows of
+        ``envs`` are final). Truncated episodes are in the returned `Rollout` only. It lets a
+        caller save finished episodes while the rest of the batch runs; it changes no number.
 
     Returns
     -------
@@ -169,6 +175,29 @@ def simulate(
         for key in ("u_guide", "u_res", "u_proposed"):
             stages[key] = np.zeros((b, horizon, n, 2))
         stages["lam"] = np.zeros((b, horizon, n))
+
+    def _rollout(last: int) -> Rollout:
+        cut = {}
+        if record and last < horizon:
+            cut = {"poses": rec_poses[:, : last + 1], "controls": rec_controls[:, :last]}
+        return Rollout(
+            steps=steps,
+            success=success,
+            formation_error=err_sum / np.maximum(steps, 1),
+            collisions=collisions,
+            safety_violations=violations,
+            reward=reward,
+            control_effort=effort / np.maximum(steps, 1),
+            filter_fallbacks=fallbacks,
+            filter_unsolved=unsolved,
+            filter_slack=slack,
+            dt=world.dt,
+            poses=cut.get("poses", rec_poses),
+            controls=cut.get("controls", rec_controls),
+            filter_time=filter_time,
+            stages={key: val[:, :last] for key, val in stages.items()} if record and last < horizon else stages,
+            wall_time=time.perf_counter() - t0,
+        )
 
     gstate = pipeline.reset(world, poses)
     last = 0
@@ -211,31 +240,11 @@ def simulate(
         active &= ~done
         poses = nxt
         last = k + 1
+        if on_finish is not None and done.any():
+            on_finish(np.flatnonzero(done), _rollout(last))
         if progress is not None:
             progress(k)
         if not active.any():
             break
 
-    if record and last < horizon:
-        rec_poses = rec_poses[:, : last + 1]
-        rec_controls = rec_controls[:, :last]
-        for key in stages:
-            stages[key] = stages[key][:, :last]
-    return Rollout(
-        steps=steps,
-        success=success,
-        formation_error=err_sum / np.maximum(steps, 1),
-        collisions=collisions,
-        safety_violations=violations,
-        reward=reward,
-        control_effort=effort / np.maximum(steps, 1),
-        filter_fallbacks=fallbacks,
-        filter_unsolved=unsolved,
-        filter_slack=slack,
-        dt=world.dt,
-        poses=rec_poses,
-        controls=rec_controls,
-        filter_time=filter_time,
-        stages=stages,
-        wall_time=time.perf_counter() - t0,
-    )
+    return _rollout(last)

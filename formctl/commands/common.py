@@ -36,7 +36,9 @@ def add_episode_args(p: argparse.ArgumentParser, *, default_out: str | None = No
     p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (episode i uses seed + i)")
     p.add_argument("--out", default=default_out, required=default_out is None, help="output folder")
     p.add_argument("--batch", type=int, default=50, help="environments simulated at once")
-    p.add_argument("--overwrite", action="store_true", help="replace results already in --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a run of other settings in --out (deletes only the files its manifest lists)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (also hidden when stderr is not a terminal)")
 
 
 def spec_from_args(args: argparse.Namespace) -> PipelineSpec:

@@ -45,7 +45,8 @@ def main(args: argparse.Namespace) -> int:
     pipeline = build_pipeline(spec)
     out = Path(args.out)
     meta = {"config": {"scenario": "paper", "pipeline": spec.as_dict(), "seed": args.seed}}
-    doc = evaluate([paper_scenario()], pipeline, [args.seed], out, meta=meta, overwrite=True, progress=False)
+    doc = evaluate([paper_scenario()], pipeline, [args.seed], out, meta=meta, overwrite=True, progress=False,
+                   command="demo", outputs=("trajectories.png",))
     ep = doc["episodes"][0]
     png = plot_trajectories(load_episode(out / ep["file"]), out / "trajectories.png",
                             title=_title(spec, ep))

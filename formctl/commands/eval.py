@@ -14,7 +14,7 @@ from formctl.commands.common import add_episode_args, add_pipeline_args
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
 from formctl.evaluation import evaluate, scenario_configs
-from formctl.io import atomic_write_text
+from formctl.io import atomic_write_text, strict_json
 from formctl.registry import GUIDANCE
 
 COLUMNS = (
@@ -90,10 +90,12 @@ def main(args: argparse.Namespace) -> int:
     meta = {"config": {"target": args.target, "scenario": args.scenario, "pipeline": spec.as_dict(),
                        "mismatch": mm.as_dict(), "seed": args.seed}}
     out = Path(args.out)
-    doc = evaluate(configs, pipeline, seeds, out, batch=args.batch, meta=meta, overwrite=args.overwrite)
+    doc = evaluate(configs, pipeline, seeds, out, batch=args.batch, meta=meta, overwrite=args.overwrite,
+                   progress=not args.no_progress, command="eval", outputs=("table.json",))
     label = f"{args.target} {'disturbed' if args.noise else 'nominal'}{'' if mm.nominal else ' mismatch'}"
     summary = table_summary(doc["episodes"])
-    atomic_write_text(out / "table.json", json.dumps({"setting": label, **meta, "columns": summary}, indent=2))
+    atomic_write_text(out / "table.json",
+                      json.dumps(strict_json({"setting": label, **meta, "columns": summary}), indent=2, allow_nan=False))
     print(format_rows({label: summary}))
     print(f"wrote {len(doc['episodes'])} episodes, metrics.json and table.json to {out}")
     return 0

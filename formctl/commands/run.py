@@ -26,7 +26,8 @@ def main(args: argparse.Namespace) -> int:
     pipeline = build_pipeline(spec)
     seeds = [args.seed + i for i in range(args.episodes)]
     meta = {"config": {"scenario": args.scenario, "pipeline": spec.as_dict(), "seed": args.seed}}
-    doc = evaluate(configs, pipeline, seeds, Path(args.out), batch=args.batch, meta=meta, overwrite=args.overwrite)
+    doc = evaluate(configs, pipeline, seeds, Path(args.out), batch=args.batch, meta=meta, overwrite=args.overwrite,
+                   progress=not args.no_progress, command="run")
     label = f"{args.scenario} {'disturbed' if args.noise else 'nominal'}"
     print(format_table({label: doc["summary"]}))
     print(f"wrote {len(doc['episodes'])} episodes and metrics.json to {args.out}")

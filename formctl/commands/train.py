@@ -6,9 +6,16 @@ import argparse
 from pathlib import Path
 
 from formctl.commands.common import add_episode_args, add_pipeline_args
-from formctl.errors import ConfigError
+from formctl.errors import CheckpointError, ConfigError
+from formctl.runfolder import MANIFEST, RunFolder, check_out_path, settings_diff
 
 RUN_FILES = ("checkpoint.pt", "log.jsonl", "eval.jsonl", "config.json", "best.pt", "learning_curve.png")
+#: Settings a resumed or rerun training may change without being another run.
+FREE_KEYS = ("episodes", "curriculum_fraction", "max_minutes")
+#: The flag behind each configuration key, for messages.
+FLAGS = {"num_envs": "--batch", "algo.algo": "--algo", "algo.hidden": "--hidden", "seed": "--seed",
+         "algo.warmup": "--warmup", "env.guidance": "--guidance", "env.filter": "--filter"}
+_DEFAULTS: dict[str, object] = {}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -33,8 +40,59 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-every", type=int, default=200, help="episodes between checkpoints")
     p.add_argument("--minutes", type=float, default=None, help="stop (resumably) after this much wall time")
     p.add_argument("--no-buffer", action="store_true", help="leave the replay buffer out of checkpoints")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
+    _DEFAULTS.update(vars(p.parse_args([])))
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _settings(cfg) -> dict:  # noqa: ANN001 - TrainConfig
+    return {k: v for k, v in cfg.as_dict().items() if k not in FREE_KEYS}
+
+
+def _changed_flags(args: argparse.Namespace, saved) -> list[str]:  # noqa: ANN001 - TrainConfig
+    """Settings given on the command line that differ from the saved run's (``key: old -> new``)."""
+    ns = argparse.Namespace(**{**vars(args), **{k: v for k, v in _DEFAULTS.items() if k != "func"}})
+    given = _flat(_settings(_config(args)))
+    default = _flat(_settings(_config(ns)))
+    old = _flat(_settings(saved))
+    keys = [k for k in given if given[k] != default.get(k) and given[k] != old.get(k)]
+    return [f"{FLAGS.get(k, k)}: {line.split(': ', 1)[1]}" for k in keys for line in settings_diff(old[k], given[k])]
+
+
+def _resume(args: argparse.Namespace):  # noqa: ANN202 - (TrainConfig, Path)
+    from formctl.rl.residual import CHECKPOINT_FORMAT, load_checkpoint_file
+    from formctl.rl.train import TrainConfig
+
+    out = Path(args.resume)
+    if out.is_file():
+        raise ConfigError(f"--resume: {out} is a file; give the training run folder (a policy file is used with "
+                          "--controller or eval)")
+    if not (out / "checkpoint.pt").exists():
+        if (out / MANIFEST).exists():
+            raise ConfigError(f"--resume: {out} has no checkpoint yet (stopped before its first one); rerun it "
+                              f"without --resume to start it again")
+        raise ConfigError(f"--resume: no training run in {out} (no checkpoint.pt)")
+    state = load_checkpoint_file(out / "checkpoint.pt")
+    if state.get("format") != CHECKPOINT_FORMAT or "config" not in state:
+        raise CheckpointError(f"--resume: {out / 'checkpoint.pt'} is a policy file, not a training checkpoint")
+    saved = TrainConfig.from_dict(state["config"])
+    changed = _changed_flags(args, saved)
+    if changed:
+        raise ConfigError(f"--resume: the run in {out} was started with other settings ({'; '.join(changed)}); drop "
+                          "those flags to continue it, or start a new run with --out")
+    if (out / MANIFEST).exists():
+        RunFolder(out, "train", _settings(saved), "random-training", RUN_FILES, flag="--resume")
+    episodes = args.episodes if args.episodes != _DEFAULTS.get("episodes") else saved.episodes
+    return TrainConfig.from_dict({**saved.as_dict(), "episodes": episodes}), out
 
 
 def _config(args: argparse.Namespace):  # noqa: ANN202 - TrainConfig (imported lazily)
@@ -81,19 +139,16 @@ def main(args: argparse.Namespace) -> int:
     except ModuleNotFoundError as exc:
         raise ConfigError(f"train: needs {exc.name!r}; install formctl[rl]") from None
     if args.resume is not None:
-        from formctl.rl.residual import load_checkpoint_file
-        from formctl.rl.train import TrainConfig
-
-        out = Path(args.resume)
-        saved = TrainConfig.from_dict(load_checkpoint_file(out / "checkpoint.pt")["config"])
-        episodes = args.episodes if args.episodes != 2000 else saved.episodes
-        cfg = TrainConfig.from_dict({**saved.as_dict(), "episodes": episodes})
+        cfg, out = _resume(args)
         result = train(cfg, out, resume=True, progress=not args.no_progress)
     else:
         cfg = _config(args)
-        out = Path(args.out)
-        if args.overwrite:
-            for name in RUN_FILES:
+        out = check_out_path(args.out)
+        folder = RunFolder(out, "train", _settings(cfg), "random-training", RUN_FILES, overwrite=args.overwrite)
+        if folder.resumed:
+            if (out / "checkpoint.pt").exists():
+                raise ConfigError(f"--out: {out} already holds this training run; continue it with --resume {out}")
+            for name in RUN_FILES:  # stopped before its first checkpoint: nothing to keep, start over
                 (out / name).unlink(missing_ok=True)
         result = train(cfg, out, progress=not args.no_progress)
     ev = result["last_eval"]

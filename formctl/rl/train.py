@@ -335,7 +335,8 @@ def train(
     b, n = env.num_envs, env.n_robots
     obs = env.observe()
     log_fh = open(out / "log.jsonl", "a")  # noqa: SIM115 - kept open for the whole run
-    bar = tqdm(total=cfg.episodes, initial=run.episodes_done, desc=f"train {acfg.algo}", unit="ep", disable=not progress)
+    bar = tqdm(total=cfg.episodes, initial=run.episodes_done, desc=f"train {acfg.algo}", unit="ep",
+               disable=None if progress else True)
     t_start = time.perf_counter() - run.wall
     last_eval: dict[str, Any] = {}
 
