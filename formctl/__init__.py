@@ -1,35 +1,68 @@
 """formctl: rigid multi-formation control of wheeled mobile robots.
 
 Classical guidance plus an optimisation-based safety filter first; learned residual
-policies plug in as correctors. See DESIGN notes in ``docs/`` and the README.
+policies plug in as correctors. See ``docs/`` and the README.
+
+The names below load on first use (PEP 562), so ``import formctl`` (and the command line's
+start) stays light. When Gymnasium is installed, importing formctl registers the environment
+``formctl/MultiFormation-v0`` (`formctl.rl.env.MultiFormationEnv`) for ``gymnasium.make``.
 """
 
-from formctl.builder import PipelineSpec, build_pipeline
-from formctl.controller import Controller
-from formctl.errors import CheckpointError, ConfigError, FormctlError, SolverError, StateError
-from formctl.generators import paper_scenario, random_scenario
-from formctl.scenario import ScenarioConfig, load_scenario
-from formctl.simulator import simulate
-from formctl.world import World, build_world, load_world
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from typing import Any
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "CheckpointError",
-    "Controller",
-    "PipelineSpec",
-    "build_pipeline",
-    "simulate",
-    "ConfigError",
-    "FormctlError",
-    "ScenarioConfig",
-    "SolverError",
-    "StateError",
-    "World",
-    "build_world",
-    "load_scenario",
-    "load_world",
-    "paper_scenario",
-    "random_scenario",
-    "__version__",
-]
+#: Public name -> the module that defines it.
+_EXPORTS = {
+    "CheckpointError": "formctl.errors",
+    "ConfigError": "formctl.errors",
+    "FormctlError": "formctl.errors",
+    "SolverError": "formctl.errors",
+    "StateError": "formctl.errors",
+    "Controller": "formctl.controller",
+    "PipelineSpec": "formctl.builder",
+    "build_pipeline": "formctl.builder",
+    "simulate": "formctl.simulator",
+    "ScenarioConfig": "formctl.scenario",
+    "load_scenario": "formctl.scenario",
+    "paper_scenario": "formctl.generators",
+    "random_scenario": "formctl.generators",
+    "World": "formctl.world",
+    "build_world": "formctl.world",
+    "load_world": "formctl.world",
+}
+
+__all__ = [*_EXPORTS, "__version__"]
+
+#: Gymnasium id of the multi-formation environment.
+GYM_ENV_ID = "formctl/MultiFormation-v0"
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'formctl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
+
+
+def _register_gym() -> None:
+    """Register `GYM_ENV_ID` with Gymnasium when it is installed (the environment itself loads on make)."""
+    if importlib.util.find_spec("gymnasium") is None:
+        return
+    import gymnasium
+
+    if GYM_ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=GYM_ENV_ID, entry_point="formctl.rl.env:MultiFormationEnv")
+
+
+_register_gym()

@@ -70,6 +70,9 @@ class PipelineSpec:
             )
         if not 0.0 <= self.alpha <= 1.0:
             raise ConfigError(f"--alpha: must be in [0, 1], got {self.alpha}")
+        if self.solver is not None and self.filter == "none":
+            raise ConfigError(f"--solver: {self.solver!r} is only used by a safety filter; add --filter central or "
+                              "--filter decentral")
         if self.gate not in ("min-rule", "none"):
             raise ConfigError(f"--gate: unknown gate {self.gate!r}; choose from min-rule, none")
         if self.controller is not None and self.controller not in CONTROLLERS and not Path(self.controller).exists():

@@ -54,20 +54,38 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code."""
-    parser = build_parser()
+    try:
+        parser = build_parser()  # imports numpy, numba, ...: Ctrl-C here is a quiet 130 too
+    except KeyboardInterrupt:
+        print("formctl: interrupted", file=sys.stderr)
+        return 130
     args = parser.parse_args(argv)
     try:
+        from formctl.commands.common import check_common_args
+
+        check_common_args(args)
         return int(args.func(args) or 0)
     except (ConfigError, CheckpointError, SolverNotFoundError, FileNotFoundError) as exc:
-        print(f"formctl: error: {exc}", file=sys.stderr)
+        print(f"formctl: error: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except RecursionError:
+        print("formctl: error: input nested too deeply", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("formctl: interrupted; finished results are saved, run again to resume", file=sys.stderr)
         return 130
     except FormctlError as exc:
-        print(f"formctl: error: {exc}", file=sys.stderr)
+        print(f"formctl: error: {one_line(exc)}", file=sys.stderr)
         return 1
 
 
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line."""
+    return " ".join(str(exc).split("\n")).strip() or type(exc).__name__
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # between the imports and main's own handler
+        sys.exit(130)

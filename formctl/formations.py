@@ -84,6 +84,8 @@ def validate_template(offsets: np.ndarray, d_min: float, name: str = "template")
     d = np.linalg.norm(offsets[:, None, :] - offsets[None, :, :], axis=-1)
     d[np.diag_indices(n)] = np.inf
     i, j = np.unravel_index(np.argmin(d), d.shape)
+    if d[i, j] < 1e-6:
+        raise ConfigError(f"{name}: slots {min(i, j)} and {max(i, j)} coincide (two robots on one spot)")
     if d[i, j] < d_min:
         raise ConfigError(
             f"{name}: slots {min(i, j)} and {max(i, j)} are {d[i, j]:.3f} m apart, closer than d_min = {d_min} m"

@@ -33,7 +33,16 @@ __all__ = [
     "scenario_to_toml",
     "CHECKS",
     "TOML_FIELDS",
+    "LIMITS",
 ]
+
+#: Size limits of one scenario (a guard against files that would hang or fill memory).
+LIMITS = {
+    "toml_bytes": 1 << 20,  # 1 MiB
+    "formations": 64,
+    "robots_per_formation": 64,
+    "obstacles": 256,
+}
 
 
 @dataclass(frozen=True)
@@ -190,10 +199,52 @@ def _nonneg(value: Any, where: str) -> float:
     return x
 
 
+def _ranged(lo: float, hi: float, *, lo_open: bool = False, unit: str = "") -> Callable[[Any, str], float]:
+    """A checker of a finite number in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``); physical ranges."""
+
+    def check(value: Any, where: str) -> float:
+        x = _number(value, where)
+        if x < lo or (lo_open and x == lo):
+            raise ConfigError(f"{where}: must be {'>' if lo_open else '>='} {lo:g}, got {value!r}")
+        if x > hi:
+            raise ConfigError(f"{where}: {value!r} is outside the physical range {'(' if lo_open else '['}{lo:g}, "
+                              f"{hi:g}]{' ' + unit if unit else ''}")
+        return x
+
+    return check
+
+
+def _ranged_int(lo: int, hi: int) -> Callable[[Any, str], int]:
+    def check(value: Any, where: str) -> int:
+        v = _positive_int(value, where)
+        if not lo <= v <= hi:
+            raise ConfigError(f"{where}: {v} is outside [{lo}, {hi}]")
+        return v
+
+    return check
+
+
+def _ranged_vector(n: int, bound: float) -> Callable[[Any, str], tuple[float, ...]]:
+    def check(value: Any, where: str) -> tuple[float, ...]:
+        vec = _vector(value, n, where)
+        for i, x in enumerate(vec):
+            if abs(x) > bound:
+                raise ConfigError(f"{where}[{i}]: {x!r} is outside the physical range [-{bound:g}, {bound:g}] m")
+        return vec
+
+    return check
+
+
+#: Coordinates (m) beyond this are refused: float error would swamp centimetre margins.
+COORD_MAX = 1e4
+
+
 def _offsets(value: Any, where: str) -> tuple[tuple[float, float], ...]:
     if not isinstance(value, list) or not value:
         raise ConfigError(f"{where}: expected a non-empty list of [x, y] pairs")
-    return tuple(_vector(v, 2, f"{where}[{i}]") for i, v in enumerate(value))  # type: ignore[misc]
+    if len(value) > LIMITS["robots_per_formation"]:
+        raise ConfigError(f"{where}: {len(value)} robots, more than the limit of {LIMITS['robots_per_formation']}")
+    return tuple(_ranged_vector(2, 1e3)(v, f"{where}[{i}]") for i, v in enumerate(value))  # type: ignore[misc]
 
 
 #: Converter-checkers of every scalar and vector field, by section: ``check(value, where)``
@@ -202,23 +253,31 @@ def _offsets(value: Any, where: str) -> tuple[tuple[float, float], ...]:
 CHECKS: dict[str, dict[str, Callable[[Any, str], Any]]] = {
     "scenario": {
         "name": _string,
-        "workspace": lambda v, w: _vector(v, 4, w),
-        "dt": _positive,
-        "horizon": _positive_int,
-        "goal_radius": _positive,
+        "workspace": _ranged_vector(4, COORD_MAX),
+        "dt": _ranged(0.0, 10.0, lo_open=True, unit="s"),
+        "horizon": _ranged_int(1, 1_000_000),
+        "goal_radius": _ranged(0.0, 100.0, lo_open=True, unit="m"),
     },
-    "robots": {"v_max": _positive, "omega_max": _positive, "radius": _nonneg},
-    "safety": {"d_min": _nonneg, "d_safe": _nonneg, "d_group": _nonneg},
+    "robots": {
+        "v_max": _ranged(0.0, 100.0, lo_open=True, unit="m/s"),
+        "omega_max": _ranged(0.0, 100.0, lo_open=True, unit="rad/s"),
+        "radius": _ranged(0.0, 10.0, unit="m"),
+    },
+    "safety": {
+        "d_min": _ranged(0.0, 100.0, unit="m"),
+        "d_safe": _ranged(0.0, 100.0, unit="m"),
+        "d_group": _ranged(0.0, COORD_MAX, unit="m"),
+    },
     "formations": {
-        "start": lambda v, w: _vector(v, 2, w),
-        "goal": lambda v, w: _vector(v, 2, w),
+        "start": _ranged_vector(2, COORD_MAX),
+        "goal": _ranged_vector(2, COORD_MAX),
         "shape": _string,
         "offsets": _offsets,
-        "scale": _positive,
-        "heading": _number,
+        "scale": _ranged(0.0, 1e3, lo_open=True),
+        "heading": _ranged(-1e3, 1e3, unit="rad"),
         "name": _string,
     },
-    "obstacles": {"center": lambda v, w: _vector(v, 2, w), "radius": _positive},
+    "obstacles": {"center": _ranged_vector(2, COORD_MAX), "radius": _ranged(0.0, COORD_MAX, lo_open=True, unit="m")},
 }
 
 
@@ -240,12 +299,16 @@ def parse_scenario(data: Mapping[str, Any], source: str = "scenario") -> Scenari
     raw_f = data.get("formations", [])
     if not isinstance(raw_f, list) or not raw_f:
         raise ConfigError("formations: expected at least one [[formations]] entry")
+    if len(raw_f) > LIMITS["formations"]:
+        raise ConfigError(f"formations: {len(raw_f)} entries, more than the limit of {LIMITS['formations']}")
     formations = tuple(
         _section(FormationSpec, f, f"formations[{i}]", CHECKS["formations"]) for i, f in enumerate(raw_f)
     )
     raw_o = data.get("obstacles", [])
     if not isinstance(raw_o, list):
         raise ConfigError("obstacles: expected a list of [[obstacles]] entries")
+    if len(raw_o) > LIMITS["obstacles"]:
+        raise ConfigError(f"obstacles: {len(raw_o)} entries, more than the limit of {LIMITS['obstacles']}")
     obstacles = tuple(_section(ObstacleSpec, o, f"obstacles[{i}]", CHECKS["obstacles"]) for i, o in enumerate(raw_o))
     cfg = ScenarioConfig(scen, robots, safety, formations, obstacles)
     validate_scenario(cfg)
@@ -363,6 +426,24 @@ def validate_layout(
             raise ConfigError(f"{name('goal', m)}: {goals[m].tolist()} is outside the workspace {ws}")
         if centroids is not None and not inside(centroids[m]):
             raise ConfigError(f"{name('start', m)}: centroid {centroids[m].tolist()} is outside the workspace {ws}")
+        # the formation at its goal, in any heading, covers the disc of its farthest slot
+        reach = float(np.linalg.norm(offs, axis=1).max()) if len(offs) else 0.0
+        g = goals[m]
+        if min(g[0] - xmin, xmax - g[0], g[1] - ymin, ymax - g[1]) < reach:
+            raise ConfigError(f"{name('goal', m)}: {g.tolist()} is closer than the formation's footprint "
+                              f"({reach:.3f} m) to the edge of the workspace {ws}")
+        for k, o in enumerate(obstacles):
+            clear = math.dist(g, o[:2]) - o[2] - reach
+            if clear < d_safe:
+                raise ConfigError(f"{name('goal', m)}: {g.tolist()} puts the formation (footprint {reach:.3f} m) "
+                                  f"{'inside' if clear < 0 else 'within the margin of'} {name('obstacle', k)} "
+                                  f"(clearance {clear:.3f} m < d_safe = {d_safe} m)")
+    if start is not None:
+        for i, p in enumerate(start[:, :2]):
+            if not inside(p):
+                m = int(group[i])
+                raise ConfigError(f"{name('start', m)}: robot {i - edges[m]} of '{labels[m]}' starts at "
+                                  f"{[round(float(v), 3) for v in p]}, outside the workspace {ws}")
     if start is not None:
         for k, o in enumerate(obstacles):
             d = np.linalg.norm(start[:, :2] - o[:2], axis=1) - o[2]
@@ -391,7 +472,7 @@ def validate_layout(
         return
     d = np.linalg.norm(start[:, None, :2] - start[None, :, :2], axis=-1)
     d[group[:, None] == group[None, :]] = np.inf
-    if np.isfinite(d).any() and d.min() < d_min:
+    if np.isfinite(d).any() and d.min() < max(d_min, 1e-6):
         i, j = np.unravel_index(np.argmin(d), d.shape)
         raise ConfigError(f"{name('start', group[j])}: robot {j} overlaps robot {i} of {name('formation', group[i])}")
 
@@ -418,10 +499,21 @@ def load_scenario(source: str | Path) -> ScenarioConfig:
     path = Path(text)
     if not path.is_file():
         raise ConfigError(f"scenario {text!r}: no such file, and not a preset ({', '.join(PRESETS)})")
+    size = path.stat().st_size
+    if size > LIMITS["toml_bytes"]:
+        raise ConfigError(f"{path}: {size} bytes, larger than the limit of {LIMITS['toml_bytes']} for a scenario file")
     try:
-        data = tomllib.loads(path.read_text())
+        raw = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (invalid byte at offset {exc.start}); TOML files are UTF-8") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    try:
+        data = tomllib.loads(raw)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid TOML: arrays or tables nested too deeply") from None
     return parse_scenario(data, source=str(path))
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from formctl.analysis.ablation import CONDITIONS, ablation_configs, ablation_verdicts, run_rows
 from formctl.analysis.tables import table_markdown, verdicts_markdown, write_table
-from formctl.commands.common import add_episode_args, add_pipeline_args, spec_from_args
+from formctl.commands.common import add_episode_args, add_pipeline_args, seed_int, spec_from_args
 from formctl.errors import ConfigError
 
 
@@ -25,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_episode_args(p)
     add_pipeline_args(p)
     p.set_defaults(controller="residual-td3", episodes=50)
-    p.add_argument("--seeds", type=int, nargs="+", default=None,
+    p.add_argument("--seeds", type=seed_int, nargs="+", default=None,
                    help="seed blocks: each runs --episodes episodes from that seed (default: --seed)")
     p.add_argument("--versus", default="residual-ddpg",
                    help="second controller run in the full configuration (TD3 vs DDPG); 'none' to skip")

@@ -9,13 +9,59 @@ import argparse
 from typing import Any
 
 from formctl.builder import FILTER_MODES, PROJECTION_MODES, PipelineSpec
+from formctl.errors import ConfigError
 
 __all__ = [
+    "MAX_EPISODES",
+    "seed_int",
+    "positive_int",
+    "check_common_args",
     "add_pipeline_args",
     "add_episode_args",
     "spec_from_args",
     "format_table",
 ]
+
+
+#: Default ceiling of ``--episodes`` (raise it with ``--max-episodes``): past it a typo fills the disk.
+MAX_EPISODES = 10_000
+
+
+def seed_int(text: str) -> int:
+    """argparse type of a seed: an integer in [0, 2**32)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"seeds are integers in [0, 2**32), got {value}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type of a count: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def check_common_args(args: argparse.Namespace) -> None:
+    """Checks across flags, run for every subcommand before it starts (one-line `ConfigError`)."""
+    for flag in ("out", "resume"):
+        value = getattr(args, flag, None)
+        if isinstance(value, str) and not value.strip():
+            raise ConfigError(f"--{flag}: empty path; name a folder")
+    episodes, limit = getattr(args, "episodes", None), getattr(args, "max_episodes", None)
+    if isinstance(episodes, int) and limit is not None and episodes > limit:
+        raise ConfigError(f"--episodes: {episodes} is above the limit of {limit} (each episode is a file); "
+                          f"pass --max-episodes {episodes} to go on")
+    if getattr(args, "solver", None) is not None and getattr(args, "filter", "none") == "none":
+        raise ConfigError(f"--solver: {args.solver!r} is only used by a safety filter; add --filter central or "
+                          "--filter decentral")
 
 
 def add_pipeline_args(p: argparse.ArgumentParser) -> None:
@@ -32,10 +78,12 @@ def add_pipeline_args(p: argparse.ArgumentParser) -> None:
 
 def add_episode_args(p: argparse.ArgumentParser, *, default_out: str | None = None) -> None:
     """``--episodes --seed --out --batch --overwrite``."""
-    p.add_argument("--episodes", type=int, default=1, help="number of episodes")
-    p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (episode i uses seed + i)")
+    p.add_argument("--episodes", type=positive_int, default=1, help="number of episodes")
+    p.add_argument("--max-episodes", type=positive_int, default=MAX_EPISODES,
+                   help="refuse --episodes above this (a guard against typos)")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of episode 0 (episode i uses seed + i)")
     p.add_argument("--out", default=default_out, required=default_out is None, help="output folder")
-    p.add_argument("--batch", type=int, default=50, help="environments simulated at once")
+    p.add_argument("--batch", type=positive_int, default=50, help="environments simulated at once")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a run of other settings in --out (deletes only the files its manifest lists)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (also hidden when stderr is not a terminal)")

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from formctl.builder import PipelineSpec, build_pipeline
-from formctl.commands.common import format_table
+from formctl.commands.common import format_table, seed_int
 from formctl.evaluation import evaluate
 from formctl.generators import paper_scenario
 from formctl.io import load_episode
@@ -31,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--solver", default=None)
     p.add_argument("--projection", default=DEMO_DEFAULTS["projection"])
     p.add_argument("--noise", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the disturbance stream")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.set_defaults(func=main)
 

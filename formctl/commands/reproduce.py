@@ -7,6 +7,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from formctl.commands.common import positive_int, seed_int
 from formctl.errors import ConfigError
 
 
@@ -15,9 +16,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reproduce", help="regenerate the paper-shaped tables (III-VI) and figures into a report")
     p.add_argument("--out", required=True, help="output folder (report.md, tables, figures, episodes)")
     p.add_argument("--quick", action="store_true", help="small sizes (a few minutes; what CI runs)")
-    p.add_argument("--episodes", type=int, default=None, help="episodes per configuration and condition")
-    p.add_argument("--seeds", type=int, nargs="+", default=None, help="seed blocks of the episodes")
-    p.add_argument("--batch", type=int, default=50, help="environments simulated at once")
+    p.add_argument("--episodes", type=positive_int, default=None, help="episodes per configuration and condition")
+    p.add_argument("--seeds", type=seed_int, nargs="+", default=None, help="seed blocks of the episodes")
+    p.add_argument("--batch", type=positive_int, default=50, help="environments simulated at once")
     p.add_argument("--logs", nargs="+", default=None, metavar="LABEL=DIR",
                    help="training runs for Fig. 1 (default: folders with log.jsonl in formctl/policies/ and runs/)")
     p.add_argument("--overwrite", action="store_true", help="re-run results already in --out")
