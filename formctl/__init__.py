@@ -11,7 +11,9 @@ start) stays light. When Gymnasium is installed, importing formctl registers the
 from __future__ import annotations
 
 import importlib
+import importlib.abc
 import importlib.util
+import sys
 from typing import Any
 
 __version__ = "0.1.0"
@@ -55,14 +57,46 @@ def __dir__() -> list[str]:
     return sorted([*globals(), *_EXPORTS])
 
 
-def _register_gym() -> None:
-    """Register `GYM_ENV_ID` with Gymnasium when it is installed (the environment itself loads on make)."""
-    if importlib.util.find_spec("gymnasium") is None:
-        return
-    import gymnasium
-
+def _register_gym(gymnasium: Any) -> None:
+    """Register `GYM_ENV_ID` with ``gymnasium`` (the environment itself loads on ``make``)."""
     if GYM_ENV_ID not in gymnasium.registry:
         gymnasium.register(id=GYM_ENV_ID, entry_point="formctl.rl.env:MultiFormationEnv")
 
 
-_register_gym()
+class _RegisteringLoader(importlib.abc.Loader):
+    """Gymnasium's own loader, registering formctl's environment once Gymnasium has loaded."""
+
+    def __init__(self, inner: Any) -> None:
+        self._inner = inner
+
+    def create_module(self, spec: Any) -> Any:
+        return self._inner.create_module(spec)
+
+    def exec_module(self, module: Any) -> None:
+        self._inner.exec_module(module)
+        try:
+            _register_gym(module)
+        except Exception:  # noqa: BLE001 - never break ``import gymnasium``
+            pass
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
+class _GymnasiumHook(importlib.abc.MetaPathFinder):
+    """Registers the environment when Gymnasium is imported after formctl (no import cost before)."""
+
+    def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> Any:
+        if fullname != "gymnasium":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(fullname)
+        if spec is not None and spec.loader is not None:
+            spec.loader = _RegisteringLoader(spec.loader)
+        return spec
+
+
+if "gymnasium" in sys.modules:
+    _register_gym(sys.modules["gymnasium"])
+elif not any(isinstance(f, _GymnasiumHook) for f in sys.meta_path):
+    sys.meta_path.insert(0, _GymnasiumHook())

@@ -337,10 +337,11 @@ def test_sigint_during_imports_is_quiet(tmp_path):
     assert proc.returncode == 130 and "Traceback" not in proc.stderr and len(proc.stderr.splitlines()) == 1
 
 
-def test_sigint_real_signal_early_is_quiet(tmp_path):
+@pytest.mark.parametrize("delay", [0.1, 0.4])
+def test_sigint_real_signal_early_is_quiet(tmp_path, delay):
     proc = subprocess.Popen([*PY, "run", "paper", "--out", str(tmp_path / "o")], env=ENV, stderr=subprocess.PIPE,
                             stdout=subprocess.DEVNULL, text=True, cwd=tmp_path)
-    time.sleep(0.6)  # inside the imports of numpy, numba, scipy, ...
+    time.sleep(delay)  # inside the imports of numpy, numba, scipy, ...
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "Traceback" not in err, err
@@ -386,3 +387,15 @@ def test_train_resume_refuses_changed_settings(tmp_path, capsys):
     # killed before its first checkpoint: the same command starts it again
     (out / "checkpoint.pt").unlink()
     assert cli(["train", *TINY, "--out", out], capsys)[0] == 0
+
+
+def test_gymnasium_finds_the_environment_after_import_formctl_alone():
+    pytest.importorskip("gymnasium")
+    code = ("import sys, formctl\n"
+            "assert 'gymnasium' not in sys.modules and 'numpy' not in sys.modules\n"
+            "import gymnasium as gym\n"
+            "env = gym.make('formctl/MultiFormation-v0')\n"
+            "obs, _ = env.reset(seed=0)\n"
+            "print(obs.shape)\n")
+    proc = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
