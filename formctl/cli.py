@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.add_parser(sub)
+    for p in sub.choices.values():  # every flag's help ends with its default
+        p.formatter_class = argparse.ArgumentDefaultsHelpFormatter
     return parser
 
 

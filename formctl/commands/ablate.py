@@ -14,14 +14,15 @@ from pathlib import Path
 
 from formctl.analysis.ablation import CONDITIONS, ablation_configs, ablation_verdicts, run_rows
 from formctl.analysis.tables import table_markdown, verdicts_markdown, write_table
-from formctl.commands.common import add_episode_args, add_pipeline_args, seed_int, spec_from_args
+from formctl.commands.common import add_episode_args, add_pipeline_args, add_scenario_arg, seed_int, spec_from_args
 from formctl.errors import ConfigError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``ablate``."""
     p = sub.add_parser("ablate", help="run the ablation study and write one table (CSV, JSON, Markdown)")
-    p.add_argument("scenario", nargs="?", default="random", help="TOML path or preset (default: random)")
+    add_scenario_arg(p, default="random")
+    p.set_defaults(scenario_default="random")
     add_episode_args(p)
     add_pipeline_args(p)
     p.set_defaults(controller="residual-td3", episodes=50)
@@ -29,7 +30,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="seed blocks: each runs --episodes episodes from that seed (default: --seed)")
     p.add_argument("--versus", default="residual-ddpg",
                    help="second controller run in the full configuration (TD3 vs DDPG); 'none' to skip")
-    p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
+    p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS,
+                   help="conditions to run (disturbed: the paper's Gaussian noise)")
     p.add_argument("--horizon", type=int, default=None, help="steps per episode (default: the scenario's)")
     p.set_defaults(func=main)
 

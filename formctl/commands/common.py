@@ -6,6 +6,7 @@ Evaluation itself is library code: `formctl.evaluation`.
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from formctl.builder import FILTER_MODES, PROJECTION_MODES, PipelineSpec
@@ -16,6 +17,7 @@ __all__ = [
     "seed_int",
     "positive_int",
     "check_common_args",
+    "add_scenario_arg",
     "add_pipeline_args",
     "add_episode_args",
     "spec_from_args",
@@ -49,8 +51,31 @@ def positive_int(text: str) -> int:
     return value
 
 
+SCENARIO_HELP = "scenario: a TOML path, or a preset: paper, random (one random scenario per episode), random:SEED"
+
+
+def add_scenario_arg(p: argparse.ArgumentParser, default: str | None = None) -> None:
+    """``--scenario`` (every subcommand's spelling) plus the deprecated positional ``SCENARIO``."""
+    p.add_argument("--scenario", default=default, help=SCENARIO_HELP + ("" if default else " (required)"))
+    p.add_argument("scenario_pos", nargs="?", default=None, metavar="SCENARIO",
+                   help="deprecated spelling of --scenario, still accepted")
+
+
+def _resolve_scenario(args: argparse.Namespace) -> None:
+    pos = getattr(args, "scenario_pos", None)
+    if pos is not None:
+        if args.scenario_default != args.scenario and args.scenario != pos:
+            raise ConfigError(f"--scenario: given twice ({pos!r} and --scenario {args.scenario!r})")
+        if sys.stderr.isatty():
+            print(f"formctl: note: the positional SCENARIO is deprecated; write --scenario {pos}", file=sys.stderr)
+        args.scenario = pos
+    if hasattr(args, "scenario_pos") and args.scenario is None:
+        raise ConfigError("--scenario: required (a TOML path or a preset: paper, random)")
+
+
 def check_common_args(args: argparse.Namespace) -> None:
     """Checks across flags, run for every subcommand before it starts (one-line `ConfigError`)."""
+    _resolve_scenario(args)
     for flag in ("out", "resume"):
         value = getattr(args, flag, None)
         if isinstance(value, str) and not value.strip():

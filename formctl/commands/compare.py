@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from formctl.builder import build_pipeline
-from formctl.commands.common import add_episode_args, add_pipeline_args, spec_from_args
+from formctl.commands.common import add_episode_args, add_pipeline_args, add_scenario_arg, spec_from_args
 from formctl.errors import ConfigError
 from formctl.evaluation import evaluate, scenario_configs
 from formctl.generators import paper_scenario
@@ -100,8 +100,8 @@ class TimedFilter:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``compare``."""
     p = sub.add_parser("compare", help="compare guidance laws on the same episodes")
-    p.add_argument("scenario", nargs="?", default="random",
-                   help="TOML path or preset; random (default) draws one scenario per episode")
+    add_scenario_arg(p, default="random")
+    p.set_defaults(scenario_default="random")
     p.add_argument("--conditions", default="nominal",
                    help="comma list of nominal, disturbed (disturbed = the paper's Gaussian noise)")
     p.add_argument("--add-paper", action="store_true", help="append the paper preset as one more episode")

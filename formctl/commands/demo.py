@@ -26,13 +26,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``demo``."""
     p = sub.add_parser("demo", help="run the paper scenario and draw it")
     p.add_argument("--controller", default=None, help="residual corrector (residual-td3, residual-ddpg) or checkpoint")
-    p.add_argument("--guidance", default=DEMO_DEFAULTS["guidance"])
-    p.add_argument("--filter", default=DEMO_DEFAULTS["filter"])
-    p.add_argument("--solver", default=None)
-    p.add_argument("--projection", default=DEMO_DEFAULTS["projection"])
-    p.add_argument("--noise", action="store_true")
+    p.add_argument("--guidance", default=DEMO_DEFAULTS["guidance"], help="guidance law: paper, virtual, nmpc")
+    p.add_argument("--filter", default=DEMO_DEFAULTS["filter"], help="CBF-QP safety filter: none, central, decentral")
+    p.add_argument("--solver", default=None, help="QP backend of the filter (qpsolvers name; default: the filter's)")
+    p.add_argument("--projection", default=DEMO_DEFAULTS["projection"], help="Kabsch projection mode")
+    p.add_argument("--noise", action="store_true", help="the paper's Gaussian disturbance")
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the disturbance stream")
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--out", default="out/demo", help="output folder")
     p.set_defaults(func=main)
 
 

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from formctl.builder import PipelineSpec, build_pipeline
-from formctl.commands.common import add_episode_args, add_pipeline_args
+from formctl.commands.common import SCENARIO_HELP, add_episode_args, add_pipeline_args
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
 from formctl.evaluation import evaluate, scenario_configs
@@ -31,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``eval``."""
     p = sub.add_parser("eval", help="evaluate a checkpoint, a controller or a guidance law (Tables III-V)")
     p.add_argument("target", help="checkpoint/policy file, registered controller (residual-td3, ...) or guidance law")
-    p.add_argument("--scenario", default="random", help="random (one random scenario per episode), paper, or a TOML path")
+    p.add_argument("--scenario", default="random", help=SCENARIO_HELP)
     add_episode_args(p, default_out="results/eval")
     add_pipeline_args(p)
     p.set_defaults(episodes=100, seed=10000)
@@ -87,7 +87,8 @@ def main(args: argparse.Namespace) -> int:
         pipeline.plant = MismatchPlant(mm, GaussianDisturbance() if args.noise else None)
     configs = scenario_configs(args.scenario, args.episodes, args.seed)
     seeds = [args.seed + i for i in range(args.episodes)]
-    meta = {"config": {"target": args.target, "scenario": args.scenario, "pipeline": spec.as_dict(),
+    names = sorted({c.scenario.name for c in configs})
+    meta = {"scenario_name": names[0] if len(names) == 1 else args.scenario, "config": {"target": args.target, "scenario": args.scenario, "pipeline": spec.as_dict(),
                        "mismatch": mm.as_dict(), "seed": args.seed}}
     out = Path(args.out)
     doc = evaluate(configs, pipeline, seeds, out, batch=args.batch, meta=meta, overwrite=args.overwrite,
