@@ -59,6 +59,8 @@ def __dir__() -> list[str]:
 
 def _register_gym(gymnasium: Any) -> None:
     """Register `GYM_ENV_ID` with ``gymnasium`` (the environment itself loads on ``make``)."""
+    if gymnasium is None or not hasattr(gymnasium, "registry"):  # blocked (sys.modules entry None) or partial
+        return
     if GYM_ENV_ID not in gymnasium.registry:
         gymnasium.register(id=GYM_ENV_ID, entry_point="formctl.rl.env:MultiFormationEnv")
 

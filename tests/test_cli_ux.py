@@ -4,21 +4,12 @@ import argparse
 import json
 
 import pytest
+from test_faults import TWO as BASE_TWO
 
 import formctl.evaluation as evaluation
 from formctl.cli import build_parser, main
 
-TWO = """[scenario]
-name = "two formations"
-[[formations]]
-shape = "triangle"
-start = [-6.0, -6.0]
-goal = [6.0, 6.0]
-[[formations]]
-shape = "square"
-start = [-6.0, 6.0]
-goal = [6.0, -6.0]
-"""
+TWO = BASE_TWO.replace('name = "two"', 'name = "two formations"')
 
 
 def _subparsers():

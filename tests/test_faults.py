@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_scenario import BASE
 
 import formctl.evaluation as evaluation
 from formctl.cli import main
@@ -23,17 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = [sys.executable, "-m", "formctl.cli"]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
-TWO = """[scenario]
-name = "two"
-[[formations]]
-shape = "triangle"
-start = [-6.0, -6.0]
-goal = [6.0, 6.0]
-[[formations]]
-shape = "square"
-start = [-6.0, 6.0]
-goal = [6.0, -6.0]
-"""
+#: Two formations crossing an empty workspace (test_scenario's BASE without its obstacle).
+TWO = BASE.split("[[obstacles]]")[0].replace('name = "t"', 'name = "two"').lstrip()
 
 
 def cli(argv, capsys):
