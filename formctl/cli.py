@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 
 from formctl.errors import CheckpointError, ConfigError, FormctlError, SolverNotFoundError
@@ -56,11 +59,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code."""
+    # Loading the subcommands imports numpy, numba, scipy...: a KeyboardInterrupt raised inside a
+    # C extension's import can surface as an ImportError with a page of advice, so Ctrl-C here
+    # ends the process at once, quietly, with 130.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, _interrupted_while_loading) if main_thread else None
     try:
-        parser = build_parser()  # imports numpy, numba, ...: Ctrl-C here is a quiet 130 too
+        parser = build_parser()
     except KeyboardInterrupt:
         print("formctl: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     args = parser.parse_args(argv)
     try:
         from formctl.commands.common import check_common_args
@@ -79,6 +90,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FormctlError as exc:
         print(f"formctl: error: {one_line(exc)}", file=sys.stderr)
         return 1
+
+
+def _interrupted_while_loading(signum: int, frame: object) -> None:
+    os.write(2, b"formctl: interrupted\n")
+    os._exit(130)
 
 
 def one_line(exc: BaseException) -> str:

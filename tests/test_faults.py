@@ -329,14 +329,19 @@ def test_sigint_during_imports_is_quiet(tmp_path):
     assert proc.returncode == 130 and "Traceback" not in proc.stderr and len(proc.stderr.splitlines()) == 1
 
 
-@pytest.mark.parametrize("delay", [0.1, 0.4])
+@pytest.mark.parametrize("delay", [0.1, 0.4, 0.8])
 def test_sigint_real_signal_early_is_quiet(tmp_path, delay):
+    """A real Ctrl-C early in start-up: exit 130 with at most one line, never a traceback.
+
+    A signal that lands before the interpreter runs any Python code kills the process by
+    SIGINT (return code -2 here; a shell reports that as 130 too) without a word.
+    """
     proc = subprocess.Popen([*PY, "run", "paper", "--out", str(tmp_path / "o")], env=ENV, stderr=subprocess.PIPE,
                             stdout=subprocess.DEVNULL, text=True, cwd=tmp_path)
     time.sleep(delay)  # inside the imports of numpy, numba, scipy, ...
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert proc.returncode in (130, -signal.SIGINT) and "Traceback" not in err and len(err.splitlines()) <= 1, err
 
 
 # ---------------------------------------------------------------------------- training folders
