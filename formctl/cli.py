@@ -26,6 +26,7 @@ SUBCOMMANDS = (
     "formctl.commands.ablate",
     "formctl.commands.reproduce",
     "formctl.commands.export",
+    "formctl.commands.sweep",
 )
 
 
