@@ -3,14 +3,13 @@
 Each configuration is a `PipelineSpec` derived from one base spec. A configuration whose
 stage is not available (not built yet, or an optional dependency missing) is kept as a
 skipped row with the reason, so tables gain rows as stages land. Episodes are run through
-`formctl.evaluation.evaluate` into ``out/<configuration>/<condition>/seed_<s>/`` and a
-finished folder with the same settings is reused, so an interrupted study resumes.
+`formctl.evaluation.evaluate` into ``out/<configuration>/<condition>/seed_<s>/``, one executor
+cell each (`formctl.sweep.executor`: a local process pool or Ray), and a finished folder with
+the same settings is reused, so an interrupted study resumes.
 """
 
 from __future__ import annotations
 
-import json
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -19,8 +18,8 @@ from typing import Any
 from formctl.analysis.tables import Row, Verdict, compare
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import CheckpointError, ConfigError
-from formctl.evaluation import evaluate, scenario_configs
-from formctl.io import read_metrics
+from formctl.sweep.cells import cell_config, evaluate_cell, finished_episodes
+from formctl.sweep.executor import Cell, CellResult, raise_failures, run_cells
 
 __all__ = ["ablation_configs", "run_rows", "ablation_verdicts", "CONDITIONS"]
 
@@ -54,16 +53,6 @@ def ablation_configs(base: PipelineSpec, *, versus: str | None = None) -> list[t
     return out
 
 
-def _finished(folder: Path, config: Any) -> list[dict[str, Any]] | None:
-    mpath = folder / "metrics.json"
-    if not mpath.exists():
-        return None
-    doc = read_metrics(mpath)
-    if doc.get("complete", True) and doc.get("config") == json.loads(json.dumps(config)):
-        return doc["episodes"]
-    return None
-
-
 def run_rows(
     configs: Sequence[tuple[str, PipelineSpec]],
     scenario: str,
@@ -76,8 +65,15 @@ def run_rows(
     overwrite: bool = False,
     horizon: int | None = None,
     log: Callable[[str], None] = print,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    progress: bool = False,
 ) -> list[Row]:
     """Run every configuration under every condition; ``episodes`` per seed block.
+
+    Each (configuration, condition, seed block) is one executor cell (`formctl.sweep.cells.evaluate_cell`)
+    in ``out/<configuration>/<condition>/seed_<s>/``; finished cells are reused without being run.
 
     Parameters
     ----------
@@ -93,53 +89,70 @@ def run_rows(
     batch, overwrite, horizon
         As in `evaluate`.
     log : callable
+    backend, workers, address
+        Where the cells run (`formctl.sweep.executor.run_cells`).
+    progress : bool
+        Progress bar over cells.
 
     Returns
     -------
     list of Row
+
+    Raises
+    ------
+    FormctlError
+        When a cell failed (`formctl.sweep.executor.raise_failures`) (after every other cell ran; a rerun retries only the failed ones).
     """
     rows: list[Row] = []
+    cells: list[Cell] = []
+    row_cells: list[list[str]] = []
     for cond in conditions:
         if cond not in CONDITIONS:
             raise ConfigError(f"condition: choose from {', '.join(CONDITIONS)}, got {cond!r}")
         for name, spec0 in configs:
             spec = replace(spec0, noise=cond == "disturbed")
             row = Row(name=name, condition=cond, spec=spec.as_dict())
-            t0 = time.perf_counter()
             try:
                 build_pipeline(spec)
             except (ConfigError, CheckpointError, FileNotFoundError) as exc:  # a stage not built or shipped yet
                 row.skipped = str(exc)
                 log(f"skip {row.label}: {exc}")
                 rows.append(row)
+                row_cells.append([])
                 continue
+            keys = []
             for s in seeds:
-                folder = out / name / cond / f"seed_{s}"
-                config = {"scenario": scenario, "pipeline": spec.as_dict(), "seed": int(s), "episodes": episodes,
-                          "horizon": horizon}
-                eps = None if overwrite else _finished(folder, config)
-                if eps is None:
-                    pipeline = build_pipeline(spec)  # fresh stages per block: seeded correctors restart
-                    cfgs = scenario_configs(scenario, episodes, int(s))
-                    ep_seeds = [int(s) + i for i in range(episodes)]
-                    doc = evaluate(cfgs, pipeline, ep_seeds, folder, batch=batch, meta={"config": config},
-                                   overwrite=True if overwrite else _stale(folder, config), progress=False,
-                                   horizon=horizon)
-                    eps = doc["episodes"]
-                row.episodes.extend({**e, "file": f"{name}/{cond}/seed_{s}/{e['file']}"} for e in eps)
-            row.wall_time = time.perf_counter() - t0
-            log(f"{row.label}: {len(row.episodes)} episodes in {row.wall_time:.1f} s")
+                key = f"{name}/{cond}/seed_{s}"
+                kwargs = {"folder": str(out / key), "spec": spec.as_dict(), "scenario": scenario, "episodes": episodes,
+                          "seed": int(s), "horizon": horizon, "batch": batch, "overwrite": overwrite}
+                eps = None if overwrite else finished_episodes(
+                    out / key, cell_config(spec.as_dict(), scenario, episodes, int(s), horizon))
+                cells.append(Cell(key, evaluate_cell, kwargs))
+                keys.append(key)
+                if eps is not None:
+                    cells[-1] = Cell(key, _cached, {"episodes": eps})
             rows.append(row)
+            row_cells.append(keys)
+    todo = [c for c in cells if c.func is not _cached]
+    results = {c.key: CellResult(c.key, c.kwargs["episodes"]) for c in cells if c.func is _cached}
+    results.update(run_cells(todo, backend=backend, workers=workers, address=address, progress=progress, log=log,
+                             desc="ablation"))
+    for row, keys in zip(rows, row_cells):
+        if row.skipped:
+            continue
+        for key in keys:
+            eps = results[key].value or []
+            row.episodes.extend({**e, "file": f"{key}/{e['file']}"} for e in eps)
+        row.wall_time = sum(results[k].wall_s for k in keys)
+        if all(results[k].ok for k in keys):
+            log(f"{row.label}: {len(row.episodes)} episodes in {row.wall_time:.1f} s")
+    raise_failures(results, "ablation")
     return rows
 
 
-def _stale(folder: Path, config: Any) -> bool:
-    """A folder holding a finished run with other settings is replaced (it belongs to this study)."""
-    mpath = folder / "metrics.json"
-    if not mpath.exists():
-        return False
-    doc = read_metrics(mpath)
-    return doc.get("complete", True) or doc.get("config") != json.loads(json.dumps(config))
+def _cached(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """A finished cell's episodes (never dispatched: marks a reused cell)."""
+    return episodes
 
 
 def _find(rows: Sequence[Row], name: str, cond: str = "nominal") -> Row | None:

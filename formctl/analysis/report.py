@@ -279,6 +279,9 @@ def reproduce(
     batch: int = 50,
     overwrite: bool = False,
     log: Callable[[str], None] = print,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
 ) -> Path:
     """Regenerate the tables and figures into ``out/report.md`` with its PNGs.
 
@@ -297,6 +300,8 @@ def reproduce(
         Re-run results already in ``out`` (otherwise finished parts are reused).
     log : callable
         Progress messages.
+    backend, workers, address
+        Where the ablation cells run (`formctl.sweep.executor.run_cells`: local pool or Ray).
 
     Returns
     -------
@@ -330,7 +335,7 @@ def reproduce(
 
     t0 = time.perf_counter()
     rows = run_rows(configs, "random", settings.episodes, settings.seeds, out / "episodes", batch=batch,
-                    overwrite=overwrite, log=log)
+                    overwrite=overwrite, log=log, backend=backend, workers=workers, address=address)
     verdicts = ablation_verdicts(rows)
     write_table(out, "ablation", rows, verdicts, {"controller": controller, "settings": settings.__dict__})
     timing["tables (episodes)"] = time.perf_counter() - t0
@@ -344,7 +349,8 @@ def reproduce(
         vrows = [Row(n, "nominal", s.as_dict(), skipped=vwhy) for n, s in vconfigs]
     else:
         vrows = run_rows(vconfigs, "random", settings.episodes, settings.seeds, out / "episodes-virtual", batch=batch,
-                         overwrite=overwrite, log=log, conditions=("nominal",) if quick else ("nominal", "disturbed"))
+                         overwrite=overwrite, log=log, conditions=("nominal",) if quick else ("nominal", "disturbed"),
+                         backend=backend, workers=workers, address=address)
     vverdicts = [v for v in ablation_verdicts(vrows) if v.verdict != "skipped"]
     write_table(out, "ablation_virtual", vrows, vverdicts, {"controller": "residual-td3-virtual", "guidance": "virtual"})
     timing["virtual-guidance ablation"] = time.perf_counter() - t0

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from formctl.analysis.ablation import CONDITIONS, ablation_configs, ablation_verdicts, run_rows
 from formctl.analysis.tables import table_markdown, verdicts_markdown, write_table
+from formctl.commands.backend import add_backend_args, executor_kwargs
 from formctl.commands.common import add_episode_args, add_pipeline_args, spec_from_args
 from formctl.errors import ConfigError
 
@@ -31,6 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="second controller run in the full configuration (TD3 vs DDPG); 'none' to skip")
     p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
     p.add_argument("--horizon", type=int, default=None, help="steps per episode (default: the scenario's)")
+    add_backend_args(p)
     p.set_defaults(func=main)
 
 
@@ -49,7 +51,7 @@ def main(args: argparse.Namespace) -> int:
     with single_threaded():  # small-batch policy inference is fastest on one thread
         rows = run_rows(configs, args.scenario, args.episodes, seeds, out, conditions=args.conditions,
                         batch=args.batch, overwrite=args.overwrite, horizon=args.horizon,
-                        log=lambda m: print(m, file=sys.stderr))
+                        log=lambda m: print(m, file=sys.stderr), progress=True, **executor_kwargs(args))
     verdicts = ablation_verdicts(rows)
     meta = {"scenario": args.scenario, "episodes_per_seed": args.episodes, "seeds": seeds,
             "base": spec.as_dict(), "wall_time_s": time.perf_counter() - t0}

@@ -20,4 +20,5 @@ def add_backend_args(p: argparse.ArgumentParser) -> None:
 
 def executor_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     """``backend``, ``workers``, ``address`` of the parsed flags (for `formctl.sweep.executor.run_cells`)."""
-    return {"backend": args.backend, "workers": args.workers, "address": args.address}
+    return {"backend": getattr(args, "backend", "local"), "workers": getattr(args, "workers", None),
+            "address": getattr(args, "address", None)}

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from formctl.builder import build_pipeline
+from formctl.commands.backend import add_backend_args, executor_kwargs
 from formctl.commands.common import add_episode_args, add_pipeline_args, spec_from_args
 from formctl.errors import ConfigError
 from formctl.evaluation import evaluate, scenario_configs
@@ -27,9 +29,10 @@ from formctl.generators import paper_scenario
 from formctl.io import atomic_write_text
 from formctl.pipeline import FilterResult, Guidance, SafetyFilter
 from formctl.registry import GUIDANCE
+from formctl.sweep.executor import Cell, raise_failures, run_cells
 from formctl.world import World
 
-__all__ = ["add_parser", "main", "TimedGuidance", "TimedFilter", "COLUMNS", "compare"]
+__all__ = ["add_parser", "main", "TimedGuidance", "TimedFilter", "COLUMNS", "compare", "compare_cell"]
 
 CONDITIONS = ("nominal", "disturbed")
 
@@ -108,6 +111,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goal-radius", type=float, default=None, help="override r_g (m); default: the scenario's")
     add_episode_args(p, default_out="out/compare")
     add_pipeline_args(p)
+    add_backend_args(p)
     p.set_defaults(func=main)
 
 
@@ -147,28 +151,34 @@ def compare(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
             raise ConfigError(f"--conditions: unknown condition {c!r}; choose from {', '.join(CONDITIONS)}")
     if not laws or not conds:
         raise ConfigError("--guidance and --conditions need at least one entry each")
+    opts = {k: v for k, v in vars(args).items() if k != "func"}
+    cells = [Cell(f"{law}-{cond}", compare_cell, {"opts": opts, "law": law, "cond": cond})
+             for law in laws for cond in conds]
+    results = run_cells(cells, progress=len(cells) > 1, desc="compare",
+                        log=lambda m: print(m, file=sys.stderr), **executor_kwargs(args))
+    raise_failures(results, "compare")
+    return {f"{law}/{cond}": results[f"{law}-{cond}"].value for law in laws for cond in conds}
+
+
+def compare_cell(opts: dict[str, Any], law: str, cond: str) -> dict[str, Any]:
+    """One (guidance, condition) setting in ``OUT/<law>-<cond>/`` (an executor cell); returns its row."""
+    args = argparse.Namespace(**opts)
     configs = scenario_configs(args.scenario, args.episodes, args.seed)
     seeds = [args.seed + i for i in range(args.episodes)]
     if args.add_paper:
         configs = configs + [paper_scenario()]
         seeds = seeds + [args.seed + args.episodes]
-    out = Path(args.out)
-    base = spec_from_args(argparse.Namespace(**{**vars(args), "guidance": laws[0], "noise": False}))
-    rows: dict[str, dict[str, Any]] = {}
-    for law in laws:
-        for cond in conds:
-            spec = replace(base, guidance=law, noise=cond == "disturbed")
-            pipe = build_pipeline(spec)
-            tg = TimedGuidance(pipe.guidance)
-            tf = TimedFilter(pipe.safety_filter) if pipe.safety_filter is not None else None
-            pipe = replace(pipe, guidance=tg, safety_filter=tf)
-            meta = {"config": {"scenario": args.scenario, "add_paper": args.add_paper, "pipeline": spec.as_dict(),
-                               "seed": args.seed, "goal_radius": args.goal_radius}}
-            doc = evaluate(configs, pipe, seeds, out / f"{law}-{cond}", batch=args.batch, meta=meta,
-                           overwrite=args.overwrite, goal_radius=args.goal_radius)
-            key = f"{law}/{cond}"
-            rows[key] = {"guidance": law, "condition": cond, **_row(doc, tg, tf)}
-    return rows
+    base = spec_from_args(argparse.Namespace(**{**opts, "guidance": law, "noise": False}))
+    spec = replace(base, guidance=law, noise=cond == "disturbed")
+    pipe = build_pipeline(spec)
+    tg = TimedGuidance(pipe.guidance)
+    tf = TimedFilter(pipe.safety_filter) if pipe.safety_filter is not None else None
+    pipe = replace(pipe, guidance=tg, safety_filter=tf)
+    meta = {"config": {"scenario": args.scenario, "add_paper": args.add_paper, "pipeline": spec.as_dict(),
+                       "seed": args.seed, "goal_radius": args.goal_radius}}
+    doc = evaluate(configs, pipe, seeds, Path(args.out) / f"{law}-{cond}", batch=args.batch, meta=meta,
+                   overwrite=args.overwrite, goal_radius=args.goal_radius, progress=False)
+    return {"guidance": law, "condition": cond, **_row(doc, tg, tf)}
 
 
 def _fmt(v: Any, key: str) -> str:

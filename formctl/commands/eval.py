@@ -10,12 +10,14 @@ from typing import Any
 import numpy as np
 
 from formctl.builder import PipelineSpec, build_pipeline
+from formctl.commands.backend import add_backend_args, executor_kwargs
 from formctl.commands.common import add_episode_args, add_pipeline_args
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
 from formctl.evaluation import evaluate, scenario_configs
 from formctl.io import atomic_write_text
 from formctl.registry import GUIDANCE
+from formctl.sweep.executor import Cell, raise_failures, run_cells
 
 COLUMNS = (
     ("success", "success %"),
@@ -36,6 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_pipeline_args(p)
     p.set_defaults(episodes=100, seed=10000)
     p.add_argument("--mismatch", default=None, help="model mismatch, e.g. gain_v=0.8,bias_omega=0.1,slip=0.2")
+    add_backend_args(p)
     p.set_defaults(func=main)
 
 
@@ -69,11 +72,23 @@ def format_rows(rows: dict[str, dict[str, tuple[float, float]]]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Evaluate ``args.target`` and write episodes, ``metrics.json`` and ``table.json``."""
-    from formctl.rl.mismatch import MismatchPlant, parse_mismatch  # numpy only, no torch
-
+    """Evaluate ``args.target`` (one executor cell) and write episodes, ``metrics.json`` and ``table.json``."""
     if args.controller is not None:
         raise ConfigError("--controller: give the controller or checkpoint as the positional TARGET")
+    opts = {k: v for k, v in vars(args).items() if k != "func"}
+    results = run_cells([Cell("eval", eval_cell, {"opts": opts})], progress=False, **executor_kwargs(args))
+    raise_failures(results, "eval")
+    label, summary, n = results["eval"].value
+    print(format_rows({label: summary}))
+    print(f"wrote {n} episodes, metrics.json and table.json to {args.out}")
+    return 0
+
+
+def eval_cell(opts: dict[str, Any]) -> tuple[str, dict[str, tuple[float, float]], int]:
+    """The evaluation as an executor cell: writes ``--out``; returns ``(label, table summary, episodes)``."""
+    from formctl.rl.mismatch import MismatchPlant, parse_mismatch  # numpy only, no torch
+
+    args = argparse.Namespace(**opts)
     guidance, controller = args.guidance, args.target
     if args.target in GUIDANCE:
         guidance, controller = args.target, None
@@ -90,10 +105,9 @@ def main(args: argparse.Namespace) -> int:
     meta = {"config": {"target": args.target, "scenario": args.scenario, "pipeline": spec.as_dict(),
                        "mismatch": mm.as_dict(), "seed": args.seed}}
     out = Path(args.out)
-    doc = evaluate(configs, pipeline, seeds, out, batch=args.batch, meta=meta, overwrite=args.overwrite)
+    doc = evaluate(configs, pipeline, seeds, out, batch=args.batch, meta=meta, overwrite=args.overwrite,
+                   progress=getattr(args, "backend", "local") == "local")
     label = f"{args.target} {'disturbed' if args.noise else 'nominal'}{'' if mm.nominal else ' mismatch'}"
     summary = table_summary(doc["episodes"])
     atomic_write_text(out / "table.json", json.dumps({"setting": label, **meta, "columns": summary}, indent=2))
-    print(format_rows({label: summary}))
-    print(f"wrote {len(doc['episodes'])} episodes, metrics.json and table.json to {out}")
-    return 0
+    return label, summary, len(doc["episodes"])

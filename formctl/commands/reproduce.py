@@ -7,6 +7,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from formctl.commands.backend import add_backend_args, executor_kwargs
 from formctl.errors import ConfigError
 
 
@@ -21,6 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--logs", nargs="+", default=None, metavar="LABEL=DIR",
                    help="training runs for Fig. 1 (default: folders with log.jsonl in formctl/policies/ and runs/)")
     p.add_argument("--overwrite", action="store_true", help="re-run results already in --out")
+    add_backend_args(p)
     p.set_defaults(func=main)
 
 
@@ -47,6 +49,6 @@ def main(args: argparse.Namespace) -> int:
             logs[label] = Path(folder)
     with single_threaded():  # small-batch policy inference is fastest on one thread
         path = reproduce(Path(args.out), settings, quick=args.quick, logs=logs, batch=args.batch,
-                         overwrite=args.overwrite, log=lambda m: print(m, file=sys.stderr))
+                         overwrite=args.overwrite, log=lambda m: print(m, file=sys.stderr), **executor_kwargs(args))
     print(f"report: {path}")
     return 0

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
+from typing import Any
 
+from formctl.commands.backend import add_backend_args, executor_kwargs
 from formctl.commands.common import add_episode_args, add_pipeline_args
 from formctl.errors import ConfigError
 
@@ -34,6 +37,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--minutes", type=float, default=None, help="stop (resumably) after this much wall time")
     p.add_argument("--no-buffer", action="store_true", help="leave the replay buffer out of checkpoints")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--horizon", type=int, default=None, help="steps per training episode (default: the scenario's)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
+                   help="train these seeds in parallel, each in OUT/seed_<S>/ (resumable), then evaluate them together")
+    p.add_argument("--test-episodes", type=int, default=20,
+                   help="with --seeds: test episodes per seed (random scenarios from seed 10000); 0 skips")
+    add_backend_args(p)
     p.set_defaults(func=main)
 
 
@@ -61,7 +70,7 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - TrainConfig (imported l
     env = EnvConfig(
         guidance=args.guidance, filter=args.filter, solver=args.solver, projection=args.projection, alpha=args.alpha,
         gate=args.gate, noise=args.noise, mismatch=parse_mismatch(args.mismatch).as_dict() if args.mismatch else {},
-        residual_scale=args.residual_scale, reward=reward,
+        residual_scale=args.residual_scale, reward=reward, horizon=args.horizon,
     )
     algo = AlgoConfig.preset(
         args.algo, warmup=args.warmup, hidden=hidden, updates_per_step=args.updates_per_step,
@@ -80,6 +89,8 @@ def main(args: argparse.Namespace) -> int:
         from formctl.rl.train import train
     except ModuleNotFoundError as exc:
         raise ConfigError(f"train: needs {exc.name!r}; install formctl[rl]") from None
+    if args.seeds is not None:
+        return _train_seeds(args)
     if args.resume is not None:
         from formctl.rl.residual import load_checkpoint_file
         from formctl.rl.train import TrainConfig
@@ -104,4 +115,87 @@ def main(args: argparse.Namespace) -> int:
             f"reward {ev['mean_reward']:.1f}, collisions/ep {ev['collisions']:.2f}"
         )
     print(f"run folder: {out} (checkpoint.pt, best.pt, log.jsonl, eval.jsonl, learning_curve.png)")
+    return 0
+
+
+def train_cell(config: dict[str, Any], folder: str) -> dict[str, Any]:
+    """Train one seed in ``folder`` (an executor cell): start, resume an unfinished run, or reuse a finished one.
+
+    A folder holding a run with another configuration is refused (``--overwrite`` clears it).
+    """
+    from formctl.rl.residual import load_checkpoint_file
+    from formctl.rl.train import TrainConfig, train
+
+    cfg = TrainConfig.from_dict(config)
+    out = Path(folder)
+    ckpt = out / "checkpoint.pt"
+    if ckpt.exists():
+        state = load_checkpoint_file(ckpt)
+        saved = TrainConfig.from_dict(state["config"])
+        if saved.as_dict() != cfg.as_dict():
+            raise ConfigError(f"--out: {out} holds a training run with other settings; pass --overwrite")
+        if state["counters"]["episodes_done"] >= cfg.episodes:
+            return {"seed": cfg.seed, "episodes": state["counters"]["episodes_done"], "reused": True}
+        result = train(None, out, resume=True, progress=False)
+    else:
+        for name in RUN_FILES:  # killed before its first checkpoint: nothing to resume from
+            (out / name).unlink(missing_ok=True)
+        result = train(cfg, out, progress=False)
+    return {"seed": cfg.seed, "episodes": result["episodes"], "reused": False}
+
+
+def _train_seeds(args: argparse.Namespace) -> int:
+    """``--seeds``: one training cell per seed, then one evaluation cell per seed's best policy, one table."""
+    from dataclasses import replace
+
+    from formctl.analysis.tables import Row, table_markdown, write_table
+    from formctl.builder import PipelineSpec
+    from formctl.sweep.cells import evaluate_cell
+    from formctl.sweep.executor import Cell, raise_failures, run_cells
+
+    if args.resume is not None:
+        raise ConfigError("--resume: not with --seeds (rerunning the same --seeds command resumes every seed)")
+    if len(set(args.seeds)) != len(args.seeds):
+        raise ConfigError("--seeds: repeated seed")
+    if args.test_episodes < 0:
+        raise ConfigError(f"--test-episodes: must be >= 0, got {args.test_episodes}")
+    base = _config(args)
+    out = Path(args.out)
+    cells = []
+    for s in args.seeds:
+        folder = out / f"seed_{s}"
+        if args.overwrite:
+            for name in RUN_FILES:
+                (folder / name).unlink(missing_ok=True)
+        cells.append(Cell(f"seed_{s}", train_cell, {"config": replace(base, seed=s).as_dict(), "folder": str(folder)}))
+    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    ex = executor_kwargs(args)
+    results = run_cells(cells, progress=not args.no_progress, log=log, desc="train", **ex)
+    raise_failures(results, "train")
+    print(f"trained seeds {', '.join(map(str, args.seeds))} in {out}/seed_<S>/")
+    if args.test_episodes == 0:
+        return 0
+    cond = "disturbed" if args.noise else "nominal"
+    evals = []
+    for s in args.seeds:
+        spec = PipelineSpec(guidance=args.guidance, controller=str((out / f"seed_{s}" / "best.pt").resolve()),
+                            filter=args.filter, solver=args.solver, projection=args.projection, alpha=args.alpha,
+                            noise=args.noise, gate=args.gate)
+        evals.append(Cell(f"seed_{s}/test", evaluate_cell, {
+            "folder": str(out / f"seed_{s}" / "test"), "spec": spec.as_dict(), "scenario": "random",
+            "episodes": args.test_episodes, "seed": 10_000, "horizon": None, "batch": 50, "overwrite": args.overwrite}))
+    tested = run_cells(evals, progress=not args.no_progress, log=log, desc="test", **ex)
+    raise_failures(tested, "train (test episodes)")
+    rows = []
+    for s, c in zip(args.seeds, evals):
+        eps = [{**e, "file": f"seed_{s}/test/{e['file']}"} for e in tested[c.key].value]
+        rows.append(Row(name=f"seed {s}", condition=cond, spec=c.kwargs["spec"], episodes=eps,
+                        wall_time=tested[c.key].wall_s))
+    if len(rows) > 1:
+        rows.append(Row(name="all seeds", condition=cond, spec={**rows[0].spec, "controller": "best.pt of each seed"},
+                        episodes=[e for r in rows for e in r.episodes]))
+    write_table(out, "train_seeds", rows, (), {"seeds": list(args.seeds), "train": base.as_dict(),
+                                               "test_episodes": args.test_episodes, "test_seed": 10_000})
+    print(table_markdown(rows, keys=("success", "reward", "time_to_goal", "formation_error", "collisions")))
+    print(f"wrote {out / 'train_seeds.md'}, .csv and .json")
     return 0

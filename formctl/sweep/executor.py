@@ -21,6 +21,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
+import pickle
 import sys
 import time
 import traceback
@@ -30,9 +31,9 @@ from typing import Any
 
 from tqdm import tqdm
 
-from formctl.errors import ConfigError
+from formctl.errors import ConfigError, FormctlError
 
-__all__ = ["BACKENDS", "Cell", "CellResult", "default_workers", "run_cells", "failures_message"]
+__all__ = ["BACKENDS", "Cell", "CellResult", "default_workers", "run_cells", "failures_message", "raise_failures"]
 
 BACKENDS = ("local", "ray")
 
@@ -70,6 +71,8 @@ class CellResult:
     traceback : str or None
     wall_s : float
         Seconds the cell ran (in its worker).
+    exception : Exception or None
+        The exception itself when it could be sent back from the worker.
     """
 
     key: str
@@ -77,6 +80,7 @@ class CellResult:
     error: str | None = None
     traceback: str | None = None
     wall_s: float = 0.0
+    exception: BaseException | None = None
 
     @property
     def ok(self) -> bool:
@@ -100,19 +104,24 @@ def _single_thread() -> None:
         torch.set_num_threads(1)
 
 
-def _call(func: Callable[..., Any], kwargs: Mapping[str, Any]) -> tuple[Any, str | None, str | None, float]:
-    """Run one cell in a worker: ``(value, error, traceback, wall_s)``; exceptions are returned, not raised."""
+def _call(func: Callable[..., Any], kwargs: Mapping[str, Any]) -> tuple[Any, ...]:
+    """Run one cell in a worker: ``(value, error, traceback, wall_s, exception)``; exceptions are returned."""
     _single_thread()
     t0 = time.perf_counter()
     try:
         value = func(**kwargs)
     except Exception as exc:  # noqa: BLE001 - reported per cell; the others go on
-        return None, f"{type(exc).__name__}: {exc}", traceback.format_exc(), time.perf_counter() - t0
+        try:
+            pickle.loads(pickle.dumps(exc))
+            sent: BaseException | None = exc
+        except Exception:  # noqa: BLE001 - an exception that does not pickle is sent as text only
+            sent = None
+        return None, f"{type(exc).__name__}: {exc}", traceback.format_exc(), time.perf_counter() - t0, sent
     finally:
         torch = sys.modules.get("torch")
         if torch is not None:
             torch.set_num_threads(1)
-    return value, None, None, time.perf_counter() - t0
+    return value, None, None, time.perf_counter() - t0, None
 
 
 class _Progress:
@@ -202,9 +211,9 @@ def run_cells(
     return {k: results[k] for k in keys}
 
 
-def _result(key: str, out: tuple[Any, str | None, str | None, float]) -> CellResult:
-    value, error, tb, wall = out
-    return CellResult(key, value, error, tb, wall)
+def _result(key: str, out: tuple[Any, ...]) -> CellResult:
+    value, error, tb, wall, exc = out
+    return CellResult(key, value, error, tb, wall, exc)
 
 
 def _run_local(cells: Sequence[Cell], workers: int, bar: _Progress, log, results: dict[str, CellResult]) -> None:  # noqa: ANN001
@@ -212,6 +221,7 @@ def _run_local(cells: Sequence[Cell], workers: int, bar: _Progress, log, results
     if workers == 1:
         torch = sys.modules.get("torch")
         threads = torch.get_num_threads() if torch is not None else None
+        omp = os.environ.get("OMP_NUM_THREADS")
         try:
             for c in cells:
                 bar.show(1)
@@ -219,8 +229,11 @@ def _run_local(cells: Sequence[Cell], workers: int, bar: _Progress, log, results
                 results[c.key] = res
                 bar.finish(res, log)
         finally:
-            if threads is not None:
-                torch.set_num_threads(threads)
+            torch = sys.modules.get("torch")  # imported by a cell, perhaps
+            if torch is not None:
+                torch.set_num_threads(threads if threads is not None else torch.get_num_threads())
+            if omp is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
         bar.show(0)
         return
     ctx = multiprocessing.get_context("spawn")
@@ -301,3 +314,27 @@ def failures_message(results: Mapping[str, CellResult], limit: int = 5) -> str:
     parts = [f"{r.key}: {r.error}" for r in bad[:limit]]
     more = f"; and {len(bad) - limit} more" if len(bad) > limit else ""
     return f"{len(bad)} of {len(results)} cell(s) failed ({'; '.join(parts)}{more})"
+
+
+def raise_failures(results: Mapping[str, CellResult], what: str) -> None:
+    """Raise for failed cells (after all ran): a lone cell's own exception, else one error naming them all.
+
+    The error is of the failures' common formctl class when they share one (a `ConfigError` stays a
+    `ConfigError`, exit 2 on the command line), else `FormctlError`.
+
+    Parameters
+    ----------
+    results : mapping of key -> CellResult
+    what : str
+        Prefix of the message (the command).
+    """
+    bad = [r for r in results.values() if not r.ok]
+    if not bad:
+        return
+    if len(results) == 1 and bad[0].exception is not None:
+        raise bad[0].exception
+    kinds = {type(r.exception) for r in bad}
+    cls = kinds.pop() if len(kinds) == 1 else FormctlError
+    if not (isinstance(cls, type) and issubclass(cls, FormctlError)):
+        cls = FormctlError
+    raise cls(f"{what}: {failures_message(results)}; run again to retry them")
