@@ -19,13 +19,14 @@ Backends
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
 import os
 import pickle
 import sys
 import time
 import traceback
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -73,6 +74,8 @@ class CellResult:
         Seconds the cell ran (in its worker).
     exception : Exception or None
         The exception itself when it could be sent back from the worker.
+    cpu_s : float
+        CPU seconds of the worker process during the cell (``time.process_time``).
     """
 
     key: str
@@ -81,6 +84,7 @@ class CellResult:
     traceback: str | None = None
     wall_s: float = 0.0
     exception: BaseException | None = None
+    cpu_s: float = 0.0
 
     @property
     def ok(self) -> bool:
@@ -104,10 +108,26 @@ def _single_thread() -> None:
         torch.set_num_threads(1)
 
 
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _thread_env() -> Iterator[None]:
+    """One BLAS/OpenMP thread in spawned workers (they read these when numpy loads, before any initializer)."""
+    unset = [v for v in _THREAD_VARS if v not in os.environ]
+    for v in unset:
+        os.environ[v] = "1"
+    try:
+        yield
+    finally:
+        for v in unset:
+            os.environ.pop(v, None)
+
+
 def _call(func: Callable[..., Any], kwargs: Mapping[str, Any]) -> tuple[Any, ...]:
-    """Run one cell in a worker: ``(value, error, traceback, wall_s, exception)``; exceptions are returned."""
+    """Run one cell in a worker: ``(value, error, traceback, wall_s, exception, cpu_s)``; exceptions are returned."""
     _single_thread()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         value = func(**kwargs)
     except Exception as exc:  # noqa: BLE001 - reported per cell; the others go on
@@ -116,12 +136,13 @@ def _call(func: Callable[..., Any], kwargs: Mapping[str, Any]) -> tuple[Any, ...
             sent: BaseException | None = exc
         except Exception:  # noqa: BLE001 - an exception that does not pickle is sent as text only
             sent = None
-        return None, f"{type(exc).__name__}: {exc}", traceback.format_exc(), time.perf_counter() - t0, sent
+        return (None, f"{type(exc).__name__}: {exc}", traceback.format_exc(), time.perf_counter() - t0, sent,
+                time.process_time() - c0)
     finally:
         torch = sys.modules.get("torch")
         if torch is not None:
             torch.set_num_threads(1)
-    return value, None, None, time.perf_counter() - t0, None
+    return value, None, None, time.perf_counter() - t0, None, time.process_time() - c0
 
 
 class _Progress:
@@ -212,8 +233,8 @@ def run_cells(
 
 
 def _result(key: str, out: tuple[Any, ...]) -> CellResult:
-    value, error, tb, wall, exc = out
-    return CellResult(key, value, error, tb, wall, exc)
+    value, error, tb, wall, exc, cpu = out
+    return CellResult(key, value, error, tb, wall, exc, cpu)
 
 
 def _run_local(cells: Sequence[Cell], workers: int, bar: _Progress, log, results: dict[str, CellResult]) -> None:  # noqa: ANN001
@@ -237,7 +258,7 @@ def _run_local(cells: Sequence[Cell], workers: int, bar: _Progress, log, results
         bar.show(0)
         return
     ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_single_thread) as pool:
+    with _thread_env(), cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_single_thread) as pool:
         futures = {pool.submit(_call, c.func, c.kwargs): c.key for c in cells}
         pending = set(futures)
         try:

@@ -131,7 +131,7 @@ def run_sweep(
         r = results[c.key]
         status.append({"key": c.key, "point": c.point, "scenario": c.scenario, "condition": c.condition,
                        "seed": c.seed, "status": "reused" if c.key in reused else "done" if r.ok else "failed",
-                       "error": r.error, "wall_s": round(r.wall_s, 3)})
+                       "error": r.error, "wall_s": round(r.wall_s, 3), "cpu_s": round(r.cpu_s, 3)})
     for (point, scenario, cond), group in by_row.items():
         row = Row(name=f"{point} @ {scenario}", condition=cond, spec=group[0].cell.kwargs["spec"])
         bad = [c for c in group if not results[c.key].ok]

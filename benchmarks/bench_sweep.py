@@ -1,0 +1,106 @@
+"""Wall time of one sweep of >= 32 small cells: serial, the local pool, and Ray on a local 2-CPU cluster.
+
+Each is ``formctl sweep`` timed end to end in a fresh process (imports, the pool's or Ray's start-up
+included), on the same spec in fresh output folders (nothing reused), one after the other in one
+run of this script; the metrics of every backend are checked identical. The machine load (1-minute load average)
+is printed before and after, since these are ratios of wall times on shared cores. Usage::
+
+    python benchmarks/bench_sweep.py [--horizon 400] [--episodes 40] [--workers 2] [--no-ray]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from formctl.sweep.spec import parse_sweep
+
+
+def spec_for(horizon: int, episodes: int):
+    """2 guidance laws x 2 filters x 2 scenarios x 2 conditions x 2 seed blocks = 32 cells."""
+    return parse_sweep({
+        "sweep": {"scenarios": ["paper", "random"], "episodes": episodes, "seeds": [0, 100],
+                  "conditions": ["nominal", "disturbed"], "horizon": horizon},
+        "grid": {"guidance": ["paper", "virtual"], "filter": ["none", "central"], "projection": ["safe-state"]},
+    })
+
+
+SPEC = """[sweep]
+scenarios = ["paper", "random"]
+episodes = {episodes}
+seeds = [0, 100]
+conditions = ["nominal", "disturbed"]
+horizon = {horizon}
+
+[grid]
+guidance = ["paper", "virtual"]
+filter = ["none", "central"]
+projection = ["safe-state"]
+"""
+
+
+def timed(spec: Path, out: Path, *flags: str) -> float:
+    """End-to-end wall time of ``formctl sweep`` in a fresh process (imports, pool or Ray start-up included)."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "formctl.cli", "sweep", str(spec), "--out", str(out), "--no-progress",
+                    *flags], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def metrics(out: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted((out / "cells").rglob("metrics.json"))}
+
+
+def cell_seconds(out: Path) -> str:
+    """Sum of the cells' wall and CPU seconds (CPU / wall < 1: the cells waited for a core)."""
+    cells = json.loads((out / "cells.json").read_text())["cells"]
+    wall, cpu = sum(c["wall_s"] for c in cells), sum(c["cpu_s"] for c in cells)
+    return f"cells {wall:.1f} s wall, {cpu:.1f} s CPU"
+
+
+def _cpu(out: Path) -> float:
+    return sum(c["cpu_s"] for c in json.loads((out / "cells.json").read_text())["cells"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--horizon", type=int, default=400)
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-ray", action="store_true")
+    args = ap.parse_args()
+    print(f"CPUs: {os.cpu_count()}; load average before: {os.getloadavg()[0]:.2f}")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        (tmp / "warm.toml").write_text(SPEC.format(episodes=1, horizon=5))
+        timed(tmp / "warm.toml", tmp / "warm", "--workers", "1")  # numba's on-disk cache, for every backend alike
+        spec = tmp / "sweep.toml"
+        spec.write_text(SPEC.format(episodes=args.episodes, horizon=args.horizon))
+        n = spec_for(args.horizon, args.episodes).cell_count()
+        print(f"cells: {n} ({args.episodes} episodes x {args.horizon} steps each)")
+        t_serial = timed(spec, tmp / "serial", "--workers", "1")
+        print(f"serial (--workers 1):        {t_serial:6.1f} s   ({cell_seconds(tmp / 'serial')})")
+        t_local = timed(spec, tmp / "local", "--workers", str(args.workers))
+        print(f"local, {args.workers} workers:           {t_local:6.1f} s   ({cell_seconds(tmp / 'local')})   "
+              f"speed-up vs serial x{t_serial / t_local:.2f}")
+        same = metrics(tmp / "serial") == metrics(tmp / "local")
+        if not args.no_ray:
+            t_ray = timed(spec, tmp / "ray", "--backend", "ray", "--workers", str(args.workers))
+            print(f"ray, local {args.workers}-CPU cluster:    {t_ray:6.1f} s   ({cell_seconds(tmp / 'ray')}, "
+                  f"ray start-up included)   ray / local = {t_ray / t_local:.2f}")
+            same = same and metrics(tmp / "serial") == metrics(tmp / "ray")
+        print(f"identical metrics.json across backends: {same}")
+        print(f"CPU seconds our processes got per wall second (the cores this machine gave us): "
+              f"serial {_cpu(tmp / 'serial') / t_serial:.2f}, local {_cpu(tmp / 'local') / t_local:.2f}"
+              + ("" if args.no_ray else f", ray {_cpu(tmp / 'ray') / t_ray:.2f}"))
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
