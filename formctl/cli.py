@@ -29,6 +29,7 @@ SUBCOMMANDS = (
     "formctl.commands.ablate",
     "formctl.commands.reproduce",
     "formctl.commands.export",
+    "formctl.commands.sweep",
 )
 
 
