@@ -235,6 +235,27 @@ def animate_episode(episode: Mapping[str, np.ndarray], path: str | Path, *, fps:
     return path
 
 
+def ci_bars(live: list, names: list[str], cond: str, key: str, scale: float, offset: float,
+            width: float) -> tuple[list[float], list[float], list[float], list[float]]:
+    """Positions, means and lower/upper whisker lengths of the bars of condition ``cond`` for figure ``key``.
+
+    ``live`` holds `formctl.analysis.tables.Row` objects; bar ``i`` (row named ``names[i]``) sits at
+    ``i + offset * width``. Values are multiplied by ``scale``; whiskers are the 95 % CI clipped at
+    zero (every figure is >= 0: a whisker below zero says nothing for skewed counts).
+    """
+    xs, ms, lo, hi = [], [], [], []
+    for i, name in enumerate(names):
+        r = next((r for r in live if r.name == name and r.condition == cond), None)
+        s = r.stats()[key] if r is not None else None
+        if s is None or s.n == 0:
+            continue
+        xs.append(i + offset * width)
+        ms.append(s.mean * scale)
+        lo.append(min(max(s.mean - (s.lo if np.isfinite(s.lo) else s.mean), 0.0), s.mean) * scale)
+        hi.append(max((s.hi if np.isfinite(s.hi) else s.mean) - s.mean, 0.0) * scale)
+    return xs, ms, lo, hi
+
+
 def plot_ablation_bars(rows, path: str | Path, keys: tuple[str, ...] = ("success", "formation_error", "collisions",
                                                                        "safety_violations")) -> Path:
     """Bar charts of an ablation table (`formctl.analysis.tables.Row` list): mean with 95 % CI whiskers.
@@ -253,19 +274,7 @@ def plot_ablation_bars(rows, path: str | Path, keys: tuple[str, ...] = ("success
     for ax, key in zip(axes[0], keys):
         title, scale = titles[key]
         for j, cond in enumerate(conds):
-            xs, ms, lo, hi = [], [], [], []
-            for i, name in enumerate(names):
-                r = next((r for r in live if r.name == name and r.condition == cond), None)
-                if r is None:
-                    continue
-                s = r.stats()[key]
-                if s.n == 0:
-                    continue
-                xs.append(i + (j - (len(conds) - 1) / 2) * width)
-                ms.append(s.mean * scale)
-                # every figure is >= 0: a whisker below zero says nothing (t intervals of skewed counts)
-                lo.append(min(max(s.mean - (s.lo if np.isfinite(s.lo) else s.mean), 0.0), s.mean) * scale)
-                hi.append(max((s.hi if np.isfinite(s.hi) else s.mean) - s.mean, 0.0) * scale)
+            xs, ms, lo, hi = ci_bars(live, names, cond, key, scale, j - (len(conds) - 1) / 2, width)
             ax.bar(xs, ms, width, yerr=[lo, hi], capsize=3, color=COLORS[j % len(COLORS)], label=cond)
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels(names, rotation=40, ha="right", fontsize=8)

@@ -165,9 +165,8 @@ def plot_sweep(rows: list[Row], path: Path,
     keys : tuple of str
         Figures of `formctl.analysis.tables.FIGURES`, one panel each.
     """
-    import numpy as np
 
-    from formctl.analysis.plots import COLORS, _save, plt
+    from formctl.analysis.plots import COLORS, _save, ci_bars, plt
     from formctl.analysis.tables import FIGURES
 
     titles = {k: (t, sc) for k, t, sc, _ in FIGURES}
@@ -180,16 +179,7 @@ def plot_sweep(rows: list[Row], path: Path,
     for ax, key in zip(axes[0], keys):
         title, scale = titles[key]
         for j, cond in enumerate(conds):
-            ys, ms, lo, hi = [], [], [], []
-            for i, name in enumerate(names):
-                r = next((r for r in live if r.name == name and r.condition == cond), None)
-                s = r.stats()[key] if r is not None else None
-                if s is None or s.n == 0:
-                    continue
-                ys.append(i + (j - (len(conds) - 1) / 2) * height)
-                ms.append(s.mean * scale)
-                lo.append(min(max(s.mean - (s.lo if np.isfinite(s.lo) else s.mean), 0.0), s.mean) * scale)
-                hi.append(max((s.hi if np.isfinite(s.hi) else s.mean) - s.mean, 0.0) * scale)
+            ys, ms, lo, hi = ci_bars(live, names, cond, key, scale, j - (len(conds) - 1) / 2, height)
             ax.barh(ys, ms, height, xerr=[lo, hi], capsize=2, color=COLORS[j % len(COLORS)], label=cond)
         ax.set_yticks(range(len(names)))
         ax.set_yticklabels(names, fontsize=8)
