@@ -295,3 +295,48 @@ def test_direct_daqp_call_equals_the_qpsolvers_wrapper(seed, n, m):
     assert ours.found == bool(ref.found)
     if ours.found:
         np.testing.assert_array_equal(ours.x, ref.x)
+
+
+@settings(max_examples=20)
+@given(seed=st.integers(0, 2**31), spread=st.sampled_from([0.15, 0.3, 0.6]))
+def test_batched_filter_equals_daqp(seed, spread):
+    """``solver="batched"`` (compiled dual active set, all environments in one pass) gives DAQP's
+    answer: same controls (1e-9), solved flags and active rows, and is certified."""
+    world = build_world([paper_scenario()] + [random_scenario(s) for s in range(7)])
+    rng = np.random.default_rng(seed)
+    poses = world.start.copy()
+    poses[..., :2] += rng.normal(0.0, spread, poses.shape[:2] + (2,))
+    poses[..., 2] = rng.uniform(-np.pi, np.pi, poses.shape[:2])
+    u = rng.uniform(-1.0, 1.0, poses.shape[:2] + (2,)) * world.bounds
+    ref = make_central_filter("daqp").filter(poses, u, world)
+    got = make_central_filter("batched").filter(poses, u, world)
+    assert (got.solved == ref.solved).all()
+    ok = ref.solved
+    np.testing.assert_allclose(got.controls[ok], ref.controls[ok], rtol=0, atol=1e-9)
+    assert (got.active[ok] == ref.active[ok]).all()
+    if ok.all() and (_flat(barrier_values(poses, world, PARAMS)) >= 0).all():
+        _assert_certified(poses, u, got, world)
+
+
+def test_projection_qp_matches_daqp_and_detects_infeasibility():
+    """The compiled projection QP behind ``batched``, through `solve_qp`: DAQP's optimum on random
+    feasible problems (dependent rows included), "not found" on infeasible ones."""
+    from formctl.safety.solvers import solve_qp
+
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        n, r = int(rng.integers(1, 9)), int(rng.integers(0, 12))
+        G = rng.normal(size=(r, n))
+        if r > 2:
+            G[-1] = 2.0 * G[0]  # a parallel row
+        x0 = rng.uniform(-0.5, 0.5, n)  # feasible point inside the box
+        h = G @ x0 + rng.uniform(0.0, 0.3, r)
+        q = rng.normal(size=n) * 2
+        lb, ub = -np.ones(n), np.ones(n)
+        a = solve_qp("daqp", np.eye(n), q, G, h, lb, ub)
+        b = solve_qp("batched", np.eye(n), q, G, h, lb, ub)
+        assert a.found and b.found, trial
+        np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-9)
+    bad = solve_qp("batched", np.eye(2), np.zeros(2), np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([-0.5, -0.5]),
+                   -np.ones(2), np.ones(2))
+    assert not bad.found

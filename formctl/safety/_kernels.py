@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["central_rows_kernel", "decentral_interval_kernel", "steer_kernel"]
+__all__ = ["central_rows_kernel", "env_rows", "decentral_interval_kernel", "steer_kernel"]
 
 _EPS = 1e-12
 
@@ -29,75 +29,86 @@ def _centroids(x, y, group, counts, m):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def env_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
+             A, h, needed, margin, c, s):  # pragma: no cover - compiled
+    """Rows of environment ``b`` into ``A (R, N)`` (zeroed), ``h, needed, margin (R,)`` (as
+    `central_rows_kernel`), with ``c, s (N,)`` as scratch; returns the number of rows."""
+    n = x.shape[1]
+    nl = obs.shape[1]
+    m = counts.shape[0]
+    for i in range(n):
+        c[i] = np.cos(th[b, i])
+        s[i] = np.sin(th[b, i])
+    r = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = x[b, i] - x[b, j]
+            dy = y[b, i] - y[b, j]
+            d = np.sqrt(dx * dx + dy * dy)
+            inv = 1.0 / max(d, _EPS)
+            gx, gy = dx * inv, dy * inv
+            A[r, i] = dt * (gx * c[i] + gy * s[i])
+            A[r, j] = -dt * (gx * c[j] + gy * s[j])
+            h[r] = d - d_pair
+            r += 1
+    for i in range(n):
+        for k in range(nl):
+            dx = x[b, i] - obs[b, k, 0]
+            dy = y[b, i] - obs[b, k, 1]
+            d = np.sqrt(dx * dx + dy * dy)
+            inv = 1.0 / max(d, _EPS)
+            A[r, i] = dt * (dx * inv * c[i] + dy * inv * s[i])
+            h[r] = d - obs[b, k, 2] - d_obs
+            r += 1
+    cx, cy = _centroids(x[b], y[b], group, counts, m)
+    for ga in range(m):
+        for gb in range(ga + 1, m):
+            dx = cx[ga] - cx[gb]
+            dy = cy[ga] - cy[gb]
+            d = np.sqrt(dx * dx + dy * dy)
+            inv = 1.0 / max(d, _EPS)
+            gx, gy = dx * inv, dy * inv
+            for i in range(n):
+                if group[i] == ga:
+                    A[r, i] = dt * (gx * c[i] + gy * s[i]) / counts[ga]
+                elif group[i] == gb:
+                    A[r, i] = -dt * (gx * c[i] + gy * s[i]) / counts[gb]
+            h[r] = d - d_group
+            r += 1
+    if use_ws:
+        for i in range(n):
+            A[r, i] = dt * c[i]
+            h[r] = x[b, i] - ws[0] - r_ws
+            A[r + 1, i] = -dt * c[i]
+            h[r + 1] = ws[1] - r_ws - x[b, i]
+            A[r + 2, i] = dt * s[i]
+            h[r + 2] = y[b, i] - ws[2] - r_ws
+            A[r + 3, i] = -dt * s[i]
+            h[r + 3] = ws[3] - r_ws - y[b, i]
+            r += 4
+    for k in range(r):
+        tot = 0.0
+        lhs = 0.0
+        for i in range(n):
+            tot += abs(A[k, i])
+            lhs += A[k, i] * v[b, i]
+        bk = -gamma * h[k]
+        needed[k] = -vmax * tot < bk
+        margin[k] = lhs - bk
+    return r
+
+
+@njit(cache=True)
 def central_rows_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
                         A, h, needed, margin):  # pragma: no cover - compiled
     """Fill ``A (B, R, N)`` (zeroed), ``h (B, R)``, ``needed (B, R)`` (row not implied by the box)
     and ``margin (B, R)`` (``A v - b`` at the speeds ``v (B, N)``) in the order of `central_rows`."""
     nb, n = x.shape
-    nl = obs.shape[1]
-    m = counts.shape[0]
     c = np.empty(n)
     s = np.empty(n)
     for b in range(nb):
-        for i in range(n):
-            c[i] = np.cos(th[b, i])
-            s[i] = np.sin(th[b, i])
-        r = 0
-        for i in range(n):
-            for j in range(i + 1, n):
-                dx = x[b, i] - x[b, j]
-                dy = y[b, i] - y[b, j]
-                d = np.sqrt(dx * dx + dy * dy)
-                inv = 1.0 / max(d, _EPS)
-                gx, gy = dx * inv, dy * inv
-                A[b, r, i] = dt * (gx * c[i] + gy * s[i])
-                A[b, r, j] = -dt * (gx * c[j] + gy * s[j])
-                h[b, r] = d - d_pair
-                r += 1
-        for i in range(n):
-            for k in range(nl):
-                dx = x[b, i] - obs[b, k, 0]
-                dy = y[b, i] - obs[b, k, 1]
-                d = np.sqrt(dx * dx + dy * dy)
-                inv = 1.0 / max(d, _EPS)
-                A[b, r, i] = dt * (dx * inv * c[i] + dy * inv * s[i])
-                h[b, r] = d - obs[b, k, 2] - d_obs
-                r += 1
-        cx, cy = _centroids(x[b], y[b], group, counts, m)
-        for ga in range(m):
-            for gb in range(ga + 1, m):
-                dx = cx[ga] - cx[gb]
-                dy = cy[ga] - cy[gb]
-                d = np.sqrt(dx * dx + dy * dy)
-                inv = 1.0 / max(d, _EPS)
-                gx, gy = dx * inv, dy * inv
-                for i in range(n):
-                    if group[i] == ga:
-                        A[b, r, i] = dt * (gx * c[i] + gy * s[i]) / counts[ga]
-                    elif group[i] == gb:
-                        A[b, r, i] = -dt * (gx * c[i] + gy * s[i]) / counts[gb]
-                h[b, r] = d - d_group
-                r += 1
-        if use_ws:
-            for i in range(n):
-                A[b, r, i] = dt * c[i]
-                h[b, r] = x[b, i] - ws[0] - r_ws
-                A[b, r + 1, i] = -dt * c[i]
-                h[b, r + 1] = ws[1] - r_ws - x[b, i]
-                A[b, r + 2, i] = dt * s[i]
-                h[b, r + 2] = y[b, i] - ws[2] - r_ws
-                A[b, r + 3, i] = -dt * s[i]
-                h[b, r + 3] = ws[3] - r_ws - y[b, i]
-                r += 4
-        for k in range(r):
-            tot = 0.0
-            lhs = 0.0
-            for i in range(n):
-                tot += abs(A[b, k, i])
-                lhs += A[b, k, i] * v[b, i]
-            bk = -gamma * h[b, k]
-            needed[b, k] = -vmax * tot < bk
-            margin[b, k] = lhs - bk
+        env_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
+                 A[b], h[b], needed[b], margin[b], c, s)
 
 
 @njit(cache=True)

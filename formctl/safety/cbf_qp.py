@@ -49,6 +49,7 @@ from formctl.dynamics import OMEGA, V, check_finite
 from formctl.errors import ConfigError, StateError
 from formctl.pipeline import FilterResult
 from formctl.safety._kernels import central_rows_kernel, decentral_interval_kernel, steer_kernel
+from formctl.safety._qp_kernels import central_qp_kernel
 from formctl.safety.barriers import (
     BarrierParams,
     central_pattern,
@@ -66,7 +67,7 @@ from formctl.safety.fallback import (
     relaxed_speeds,
     row_violation,
 )
-from formctl.safety.solvers import PERSISTENT, PersistentOsqp, check_solver, solve_qp
+from formctl.safety.solvers import BATCHED, PERSISTENT, PersistentOsqp, check_solver, solve_qp
 from formctl.world import World
 
 __all__ = [
@@ -114,18 +115,26 @@ def _kernel_constants(world: World, params: BarrierParams) -> tuple:
     )
 
 
+def _row_count(world: World, params: BarrierParams) -> int:
+    """Rows of `central_rows` per environment."""
+    n, m = world.n_robots, world.formations.n_formations
+    return n * (n - 1) // 2 + n * world.obstacles.shape[1] + m * (m - 1) // 2 + (4 * n if params.workspace else 0)
+
+
 def _central_kernel_rows(
-    poses: np.ndarray, v: np.ndarray, world: World, params: BarrierParams
+    poses: np.ndarray, v: np.ndarray, world: World, params: BarrierParams, envs: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`central_rows` compiled: ``A (B, R, N)``, ``h (B, R)``, ``needed (B, R)``, ``A v - b (B, R)``."""
+    """`central_rows` compiled: ``A (B, R, N)``, ``h (B, R)``, ``needed (B, R)``, ``A v - b (B, R)``
+    (of the environments ``envs`` of ``world`` only, when given: ``poses`` and ``v`` are theirs)."""
     bsz, n = v.shape
-    m = world.formations.n_formations
-    r = n * (n - 1) // 2 + n * world.obstacles.shape[1] + m * (m - 1) // 2 + (4 * n if params.workspace else 0)
+    r = _row_count(world, params)
     A = np.zeros((bsz, r, n))
     h = np.empty((bsz, r))
     needed = np.empty((bsz, r), dtype=np.bool_)
     margin = np.empty((bsz, r))
     obs, group, counts, ws = _kernel_constants(world, params)
+    if envs is not None:
+        obs = np.ascontiguousarray(obs[envs])
     central_rows_kernel(
         np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]), np.ascontiguousarray(poses[..., 2]),
         np.ascontiguousarray(v), obs, group, counts, ws, float(world.dt), params.gamma,
@@ -206,6 +215,8 @@ class CentralCbfFilter:
                 solved=ans.solved, fallback=~ans.solved, slack=ans.slack, active=ans.active,
                 solve_time=time.perf_counter() - t0,
             )
+        if self.solver == BATCHED:
+            return self._filter_batched(poses, controls, v, world, t0)
         A, h, needed, margin = _central_kernel_rows(poses, v, world, self.params)
         b = -self.params.gamma * h
         out = v.copy()
@@ -243,6 +254,42 @@ class CentralCbfFilter:
             slack=slack,
             active=active,
             solve_time=time.perf_counter() - t0,
+        )
+
+    def _filter_batched(self, poses: np.ndarray, controls: np.ndarray, v: np.ndarray, world: World,
+                        t0: float) -> FilterResult:
+        """``solver="batched"``: rows, pass-through test, QP and re-check of every environment in one
+        compiled pass (`formctl.safety._qp_kernels.central_qp_kernel`); the environments it could not
+        certify take the fallback chain here, exactly as after a failed backend QP."""
+        bsz, n = v.shape
+        p = self.params
+        out, status, active = np.empty((bsz, n)), np.empty(bsz, dtype=np.int64), np.empty(bsz, dtype=np.int64)
+        obs, group, counts, ws = _kernel_constants(world, p)
+        t = time.perf_counter()
+        central_qp_kernel(
+            np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]),
+            np.ascontiguousarray(poses[..., 2]), v, obs, group, counts, ws, float(world.dt), p.gamma,
+            world.d_min + p.buffer, world.d_safe + p.buffer, world.d_group + p.buffer, float(world.robot_radius),
+            p.workspace, float(world.v_max), TOL, _row_count(world, p), out, status, active,
+        )
+        self.qp_seconds += time.perf_counter() - t
+        slack = np.zeros(bsz)
+        failed = np.flatnonzero(status == 2)
+        if failed.size:
+            A, h, needed, _ = _central_kernel_rows(poses[failed], v[failed], world, p, envs=failed)
+            kinds = central_kinds(world, p)
+            for j, e in enumerate(failed):
+                be = -p.gamma * h[j]
+                out[e], sec = relaxed_speeds(A[j], be, h[j], v[e], kinds, world, p, self.solver, self.slack_penalty)
+                self.qp_seconds += sec
+                m_e = A[j] @ out[e] - be
+                slack[e] = np.maximum(-m_e, 0.0).sum()
+                active[e] = ((np.abs(m_e) <= TOL) & needed[j]).sum()
+        self._warm = out
+        solved = status < 2
+        return FilterResult(
+            controls=_certified_controls(poses, controls, v, out, world, p, self.steer), solved=solved,
+            fallback=~solved, slack=slack, active=active, solve_time=time.perf_counter() - t0,
         )
 
     def _persistent_for(self, world: World, shape: tuple[int, int]) -> PersistentOsqp:

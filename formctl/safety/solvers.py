@@ -1,9 +1,14 @@
-"""QP backends of the safety filter, chosen by name, all through qpsolvers.
+"""QP backends of the safety filter, chosen by name: qpsolvers backends and formctl's own ``batched``.
 
 The table below records, per backend, whether it wants sparse matrices and which options
 make its answers meet the filter's 1e-6 row check (OSQP's and proxsuite's defaults do not).
 Every answer is re-checked by the filter itself, so a loose backend costs fallbacks, never
 safety.
+
+``batched`` (`BATCHED`) is formctl's compiled dual active-set method for the filter's identity-cost
+projections (`formctl.safety._qp_kernels`): the central filter of a small world then runs every
+environment's rows, QP and re-check in one compiled pass; a QP with another cost (the relaxed
+fallback) goes to DAQP.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ __all__ = [
     "DEFAULT_SOLVER",
     "PREFERENCE",
     "PERSISTENT",
+    "BATCHED",
     "installed_solvers",
     "check_solver",
     "QpResult",
@@ -66,12 +72,17 @@ PREFERENCE = ("daqp", "quadprog", "proxqp", "piqp", "clarabel", "osqp", "highs",
 PERSISTENT = ("osqp-persistent",)
 
 
+#: formctl's compiled projection QP (always installed; identity cost only, other costs go to DAQP).
+BATCHED = "batched"
+
+
 def installed_solvers() -> list[str]:
-    """Names of the qpsolvers backends installed here (plus ``osqp-persistent`` when OSQP is)."""
+    """Names of the qpsolvers backends installed here (plus ``osqp-persistent`` when OSQP is, and
+    ``batched`` when DAQP is, for its fallback QPs)."""
     import qpsolvers
 
     have = list(qpsolvers.available_solvers)
-    return have + (["osqp-persistent"] if "osqp" in have else [])
+    return have + (["osqp-persistent"] if "osqp" in have else []) + ([BATCHED] if "daqp" in have else [])
 
 
 def _default() -> str:
@@ -153,6 +164,10 @@ def solve_qp(
     -------
     QpResult
     """
+    if solver == BATCHED:
+        if P.shape == (q.size, q.size) and np.array_equal(P, np.eye(q.size)):
+            return _solve_projection(q, G, h, lb, ub)
+        solver = "daqp"
     if solver == "daqp":
         return _solve_daqp(P, q, G, h, lb, ub)
     from qpsolvers import Problem, solve_problem
@@ -205,6 +220,22 @@ def _solve_daqp(
     except Exception:  # noqa: BLE001 - any backend failure becomes "not found"; the filter falls back
         x, found = None, False
     return QpResult(x=np.asarray(x, float) if found else None, found=bool(found), seconds=time.perf_counter() - t0)
+
+
+def _solve_projection(q: np.ndarray, G: np.ndarray | None, h: np.ndarray | None, lb: np.ndarray,
+                      ub: np.ndarray) -> QpResult:
+    """``min 1/2 |x|^2 + q'x  s.t.  G x <= h, lb <= x <= ub`` by `formctl.safety._qp_kernels.project_box_rows`."""
+    from formctl.safety._qp_kernels import project_box_rows
+
+    n = q.size
+    C = np.zeros((0, n)) if G is None else -np.ascontiguousarray(G, dtype=float)
+    d = np.zeros(0) if h is None else -np.asarray(h, dtype=float)
+    x = np.empty(n)
+    t0 = time.perf_counter()
+    found = bool(np.all(lb <= ub)) and project_box_rows(-np.asarray(q, float), C, d, C.shape[0],
+                                                        np.asarray(lb, float), np.asarray(ub, float), x)
+    found = found and bool(np.all(np.isfinite(x)))
+    return QpResult(x=x if found else None, found=found, seconds=time.perf_counter() - t0)
 
 
 class PersistentOsqp:

@@ -1,0 +1,258 @@
+"""A compiled dual active-set QP for the filter's tiny projections, and the batched central filter.
+
+`project_box_rows` solves ``min 1/2 ||x - v||^2  s.t.  C x >= d, lo <= x <= hi`` (identity cost,
+strictly convex) with the dual method of Goldfarb and Idnani: start at the unconstrained optimum
+``v``, add the most violated constraint, step along the null space of the active normals while
+the multipliers stay >= 0 (dropping a constraint whose multiplier reaches 0), until no constraint
+is violated. The active normals are kept as an orthonormal basis with its triangular factor
+(modified Gram-Schmidt, twice); a constraint is never worse-conditioned than its rows, and every
+answer is re-checked by the caller (1e-6), so a failure costs a fallback, never safety.
+
+`central_qp_kernel` runs the whole small-world central filter for every environment in one pass:
+the rows of `formctl.safety._kernels.central_rows_kernel` (same order and arithmetic), the
+pass-through test, the QP over the needed rows, the clip and the re-check of every row.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from formctl.safety._kernels import env_rows
+
+__all__ = ["project_box_rows", "central_qp_kernel"]
+
+
+@njit(cache=True)
+def _normal(k, C, nc, n, out):  # pragma: no cover - compiled
+    """Normal of constraint ``k``: a row of C, then ``x_i >= lo_i`` (e_i), then ``-x_i >= -hi_i``."""
+    if k < nc:
+        for i in range(n):
+            out[i] = C[k, i]
+    else:
+        for i in range(n):
+            out[i] = 0.0
+        if k < nc + n:
+            out[k - nc] = 1.0
+        else:
+            out[k - nc - n] = -1.0
+
+
+@njit(cache=True)
+def _rhs(k, d, lo, hi, nc, n):  # pragma: no cover - compiled
+    if k < nc:
+        return d[k]
+    if k < nc + n:
+        return lo[k - nc]
+    return -hi[k - nc - n]
+
+
+@njit(cache=True)
+def _orthogonalise(Q, R, j, w, n):  # pragma: no cover - compiled
+    """Put ``w`` against the first ``j`` columns of ``Q`` (twice); column ``j`` of ``R``; returns ``|w|``."""
+    for i in range(j + 1):
+        R[i, j] = 0.0
+    for _ in range(2):
+        for c in range(j):
+            dot = 0.0
+            for i in range(n):
+                dot += Q[i, c] * w[i]
+            R[c, j] += dot
+            for i in range(n):
+                w[i] -= dot * Q[i, c]
+    nrm = 0.0
+    for i in range(n):
+        nrm += w[i] * w[i]
+    return np.sqrt(nrm)
+
+
+@njit(cache=True)
+def _rebuild(act, q, C, nc, n, Q, R, w):  # pragma: no cover - compiled
+    """Basis of the active normals after a drop; returns False if one became dependent."""
+    for j in range(q):
+        _normal(act[j], C, nc, n, w)
+        nrm = _orthogonalise(Q, R, j, w, n)
+        if nrm <= 1e-14:
+            return False
+        R[j, j] = nrm
+        for i in range(n):
+            Q[i, j] = w[i] / nrm
+    return True
+
+
+@njit(cache=True)
+def project_box_rows(v, C, d, nc, lo, hi, x):  # pragma: no cover - compiled
+    """Solve ``min 1/2 |x - v|^2  s.t.  C[:nc] x >= d[:nc], lo <= x <= hi`` into ``x (n,)``.
+
+    Returns True when the method ended with no constraint violated by more than ~1e-12 relative to
+    its normal (the caller re-checks), False when it proved the problem infeasible or gave up."""
+    n = v.shape[0]
+    total = nc + 2 * n
+    Q = np.zeros((n, n))
+    R = np.zeros((n, n))
+    act = np.empty(n, dtype=np.int64)
+    u = np.zeros(n + 1)
+    w = np.empty(n)
+    npv = np.empty(n)
+    z = np.empty(n)
+    r = np.empty(n)
+    d1 = np.empty(n)
+    in_act = np.zeros(total, dtype=np.bool_)
+    for i in range(n):
+        x[i] = v[i]
+    q = 0
+    for _ in range(8 * total + 16):
+        # step 1: the most violated constraint (scaled by its normal) not yet active
+        p = -1
+        worst = 0.0
+        for k in range(total):
+            if in_act[k]:
+                continue
+            _normal(k, C, nc, n, npv)
+            s = -_rhs(k, d, lo, hi, nc, n)
+            nrm = 0.0
+            for i in range(n):
+                s += npv[i] * x[i]
+                nrm += npv[i] * npv[i]
+            if nrm == 0.0:
+                if s < -1e-12:
+                    return False  # 0 >= d with d > 0: infeasible
+                continue
+            s /= np.sqrt(nrm)
+            if s < worst - 1e-13:
+                worst, p = s, k
+        if p < 0:
+            return True
+        _normal(p, C, nc, n, npv)
+        up = 0.0
+        for _inner in range(8 * total + 16):
+            # step 2: primal direction z (null space of the active normals) and dual direction r
+            for c in range(q):
+                dot = 0.0
+                for i in range(n):
+                    dot += Q[i, c] * npv[i]
+                d1[c] = dot
+            for i in range(n):
+                z[i] = npv[i]
+            for c in range(q):
+                for i in range(n):
+                    z[i] -= d1[c] * Q[i, c]
+            for c in range(q - 1, -1, -1):
+                acc = d1[c]
+                for j in range(c + 1, q):
+                    acc -= R[c, j] * r[j]
+                r[c] = acc / R[c, c]
+            zz, nn = 0.0, 0.0
+            for i in range(n):
+                zz += z[i] * npv[i]
+                nn += npv[i] * npv[i]
+            full = zz > 1e-14 * nn
+            t1, kdrop = np.inf, -1
+            for c in range(q):
+                if r[c] > 0.0 and u[c] / r[c] < t1:
+                    t1, kdrop = u[c] / r[c], c
+            s = -_rhs(p, d, lo, hi, nc, n)
+            for i in range(n):
+                s += npv[i] * x[i]
+            if not full and kdrop < 0:
+                return False  # the new normal is a non-negative combination of active ones: infeasible
+            t2 = -s / zz if full else np.inf
+            t = min(t1, t2)
+            if full:
+                for i in range(n):
+                    x[i] += t * z[i]
+            for c in range(q):
+                u[c] -= t * r[c]
+            up += t
+            if full and t2 <= t1:
+                if q >= n:
+                    return False
+                for i in range(n):
+                    w[i] = npv[i]
+                nrm = _orthogonalise(Q, R, q, w, n)
+                if nrm <= 1e-14:
+                    return False
+                R[q, q] = nrm
+                for i in range(n):
+                    Q[i, q] = w[i] / nrm
+                act[q] = p
+                u[q] = up
+                in_act[p] = True
+                q += 1
+                break
+            # partial step: drop the constraint whose multiplier reached 0, keep adding p
+            in_act[act[kdrop]] = False
+            for c in range(kdrop, q - 1):
+                act[c] = act[c + 1]
+                u[c] = u[c + 1]
+            q -= 1
+            if not _rebuild(act, q, C, nc, n, Q, R, w):
+                return False
+        else:
+            return False
+    return False
+
+
+@njit(cache=True)
+def central_qp_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
+                      tol, n_rows, out, status, active):  # pragma: no cover - compiled
+    """The central filter of every environment: certified speeds ``out (B, N)``, ``status (B,)``
+    (0 pass-through, 1 QP solved and re-checked to ``tol``, 2 failed: the caller falls back) and
+    the active needed rows ``active (B,)`` at ``out``."""
+    nb, n = x.shape
+    A = np.zeros((n_rows, n))
+    h = np.empty(n_rows)
+    needed = np.empty(n_rows, dtype=np.bool_)
+    margin = np.empty(n_rows)
+    C = np.empty((n_rows, n))
+    dd = np.empty(n_rows)
+    c = np.empty(n)
+    s = np.empty(n)
+    lo = np.full(n, -vmax)
+    hi = np.full(n, vmax)
+    xs = np.empty(n)
+    for b in range(nb):
+        A[:, :] = 0.0
+        nr = env_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
+                      A, h, needed, margin, c, s)
+        ok = True
+        for k in range(nr):
+            if margin[k] < 0.0:
+                ok = False
+                break
+        if ok:
+            for i in range(n):
+                out[b, i] = v[b, i]
+            status[b] = 0
+        else:
+            nc = 0
+            for k in range(nr):
+                if needed[k]:
+                    for i in range(n):
+                        C[nc, i] = A[k, i]
+                    dd[nc] = -gamma * h[k]
+                    nc += 1
+            status[b] = 2
+            if project_box_rows(v[b], C, dd, nc, lo, hi, xs):
+                for i in range(n):
+                    xs[i] = min(max(xs[i], -vmax), vmax)
+                good = True
+                for k in range(nr):
+                    lhs = 0.0
+                    for i in range(n):
+                        lhs += A[k, i] * xs[i]
+                    margin[k] = lhs + gamma * h[k]
+                    if margin[k] < -tol:
+                        good = False
+                if good:
+                    for i in range(n):
+                        out[b, i] = xs[i]
+                    status[b] = 1
+            if status[b] == 2:
+                active[b] = 0
+                continue
+        cnt = 0
+        for k in range(nr):
+            if needed[k] and abs(margin[k]) <= tol:
+                cnt += 1
+        active[b] = cnt
