@@ -1,11 +1,19 @@
-"""Robot-steps per second of a full batched rollout, against a per-robot Python loop.
+"""Robot-steps per second of a full batched rollout, against baselines measured in the same run.
 
 A rollout step here is: the paper's guidance law, clip, unicycle dynamics, Kabsch projection
 and every per-step metric (formation error, goal distance, collisions, violations, reward).
-The baseline implements the same step with plain Python loops over environments and robots,
-measured in the same run. Usage::
+Measured, each the best of ``--repeat``:
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_rollout.py [--steps 100]
+* ``simulate`` on the fused path (`formctl.fused`, the default for this pipeline) and on the
+  staged numpy reference (``Pipeline(fused=False)``), B = 1, 64, 1024;
+* the same step in plain Python loops over environments and robots (the per-robot loop);
+* the *compiled ceiling*: one numba kernel of the unicycle step under fixed controls, the Kabsch
+  projection and the pair-collision count only (no guidance, no other metric, no Python per step);
+* VMAS ``navigation`` with 12 agents on one torch thread, B = 1024, when ``vmas`` imports.
+
+Usage::
+
+    OMP_NUM_THREADS=1 taskset -c 0 python benchmarks/bench_rollout.py [--steps 100]
 """
 
 from __future__ import annotations
@@ -13,6 +21,9 @@ from __future__ import annotations
 import argparse
 import math
 import time
+
+import numpy as np
+from numba import njit
 
 from formctl.generators import random_scenario
 from formctl.guidance import PotentialFieldGuidance
@@ -132,8 +143,9 @@ def bench_loop(world, steps: int) -> float:
     return world.batch * n * steps / (time.perf_counter() - t0)
 
 
-def bench_vectorised(world, steps: int, repeats: int = 3) -> float:
-    pipe = Pipeline(PotentialFieldGuidance(), projection=KabschProjection(0.8))
+def bench_vectorised(world, steps: int, repeats: int = 3, fused: bool = True) -> float:
+    pipe = Pipeline(PotentialFieldGuidance(), projection=KabschProjection(0.8), fused=fused)
+    simulate(world, pipe, horizon=2, record=False)  # compile outside the timing
     best = 0.0
     for _ in range(repeats):
         # far goals so no environment finishes early: every step costs the full batch
@@ -143,16 +155,109 @@ def bench_vectorised(world, steps: int, repeats: int = 3) -> float:
     return best
 
 
+@njit(cache=True)
+def _ceiling(x, y, th, v, w, dt, rx, ry, starts, counts, alpha, d_min, steps):  # pragma: no cover - compiled
+    nb, n = x.shape
+    hits = 0
+    sx, sy = np.empty(n), np.empty(n)
+    for _ in range(steps):
+        for b in range(nb):
+            for i in range(n):
+                x[b, i] += v[b, i] * np.cos(th[b, i]) * dt
+                y[b, i] += v[b, i] * np.sin(th[b, i]) * dt
+                th[b, i] += w[b, i] * dt
+            for m in range(starts.shape[0]):
+                s0, s1 = starts[m], starts[m] + counts[m]
+                mx, my = 0.0, 0.0
+                for i in range(s0, s1):
+                    mx += x[b, i]
+                    my += y[b, i]
+                mx /= counts[m]
+                my /= counts[m]
+                cr, dd = 0.0, 0.0
+                for i in range(s0, s1):
+                    cr += rx[i] * (y[b, i] - my) - ry[i] * (x[b, i] - mx)
+                    dd += rx[i] * (x[b, i] - mx) + ry[i] * (y[b, i] - my)
+                a = np.arctan2(cr, dd)
+                ca, sa = np.cos(a), np.sin(a)
+                for i in range(s0, s1):
+                    sx[i] = ca * rx[i] - sa * ry[i] + mx
+                    sy[i] = sa * rx[i] + ca * ry[i] + my
+                    x[b, i] += alpha * (sx[i] - x[b, i])
+                    y[b, i] += alpha * (sy[i] - y[b, i])
+            for i in range(n):
+                for j in range(i + 1, n):
+                    ex, ey = x[b, i] - x[b, j], y[b, i] - y[b, j]
+                    if ex * ex + ey * ey < d_min * d_min:
+                        hits += 1
+    return hits
+
+
+def bench_ceiling(world, steps: int, repeats: int = 3) -> float:
+    """Robot-steps/s of the compiled ceiling kernel (dynamics under fixed controls + Kabsch + collisions)."""
+    fs = world.formations
+    rng = np.random.default_rng(0)
+    args = (rng.uniform(0.2, 1.0, world.start.shape[:2]), rng.uniform(-0.5, 0.5, world.start.shape[:2]),
+            float(world.dt), np.ascontiguousarray(fs.offsets[:, 0]), np.ascontiguousarray(fs.offsets[:, 1]),
+            fs.starts.astype(np.int64), fs.counts.astype(np.int64), 0.8, float(world.d_min))
+    start = [np.ascontiguousarray(world.start[..., k]) for k in range(3)]
+    _ceiling(*[a.copy() for a in start], *args, 1)
+    best = 0.0
+    for _ in range(repeats):
+        x, y, th = (a.copy() for a in start)
+        t0 = time.perf_counter()
+        _ceiling(x, y, th, *args, steps)
+        best = max(best, world.batch * world.n_robots * steps / (time.perf_counter() - t0))
+    return best
+
+
+def bench_vmas(batch: int, steps: int, repeats: int = 3) -> float | None:
+    """Robot-steps/s of VMAS navigation with 12 agents on one torch thread (None without vmas)."""
+    try:
+        import torch
+        import vmas
+    except ImportError:
+        return None
+    torch.set_num_threads(1)
+    env = vmas.make_env("navigation", num_envs=batch, device="cpu", n_agents=12, continuous_actions=True, seed=0)
+    actions = [torch.zeros(batch, 2) + 0.1 for _ in range(env.n_agents)]
+    env.step(actions)
+    best = 0.0
+    for _ in range(repeats):
+        env.reset()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            env.step(actions)
+        best = max(best, batch * env.n_agents * steps / (time.perf_counter() - t0))
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
     cfgs = [random_scenario(s) for s in range(1024)]
     loop_rate = bench_loop(build_world(cfgs[:4]), args.steps)
     print(f"python loop (4 envs):        {loop_rate / 1e3:9.1f} k robot-steps/s")
+    rates = {}
     for b in (1, 64, 1024):
-        rate = bench_vectorised(build_world(cfgs[:b]), args.steps)
-        print(f"vectorised, batch {b:5d}:     {rate / 1e6:9.3f} M robot-steps/s   ratio vs loop {rate / loop_rate:8.1f}x")
+        world = build_world(cfgs[:b])
+        fused = bench_vectorised(world, args.steps, args.repeat)
+        staged = bench_vectorised(world, args.steps, args.repeat, fused=False)
+        rates[b] = fused
+        print(f"batch {b:5d}: fused {fused / 1e6:7.3f} M robot-steps/s, staged numpy {staged / 1e6:7.3f} M "
+              f"(fused/staged {fused / staged:5.2f}x)   fused vs loop {fused / loop_rate:8.1f}x")
+    world = build_world(cfgs)
+    ceiling = bench_ceiling(world, args.steps, args.repeat)
+    print(f"compiled ceiling (dynamics + Kabsch + collisions), B = 1024: {ceiling / 1e6:7.3f} M robot-steps/s; "
+          f"fused rollout = {rates[1024] / ceiling:.2f} of it")
+    vm = bench_vmas(1024, max(10, args.steps // 5), args.repeat)
+    if vm is None:
+        print("VMAS: not installed (pip install vmas)")
+    else:
+        print(f"VMAS navigation-12, 1 thread, B = 1024: {vm / 1e6:7.3f} M robot-steps/s; fused rollout "
+              f"{rates[1024] / vm:6.1f}x VMAS")
 
 
 if __name__ == "__main__":

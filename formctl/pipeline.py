@@ -213,11 +213,13 @@ class StageRecord:
 
 @dataclass
 class StepResult:
-    """The outcome of `Pipeline.step`: next poses ``(B, N, 3)``, the guidance state and the stage record."""
+    """The outcome of `Pipeline.step`: next poses ``(B, N, 3)``, the guidance state and the stage record
+    (and, from the fused path when reward weights were passed, the step's `formctl.metrics.StepMetrics`)."""
 
     poses: np.ndarray
     guidance_state: Any
     record: StageRecord
+    metrics: Any = None
 
 
 @dataclass
@@ -234,6 +236,9 @@ class Pipeline:
     safety_filter : SafetyFilter or None
     plant : Plant
     projection : Projection or None
+    fused : bool
+        Let `step` take the compiled fast path (`formctl.fused`) when every stage is of a fused
+        kind; ``False`` always runs the staged numpy reference.
     alpha : float
         The projection's fraction recorded in episode files (0 when off).
     """
@@ -245,6 +250,7 @@ class Pipeline:
     safety_filter: SafetyFilter | None = None
     plant: Plant = field(default_factory=UnicyclePlant)
     projection: Projection | None = None
+    fused: bool = True
 
     @property
     def alpha(self) -> float:
@@ -382,7 +388,7 @@ class Pipeline:
 
     def step(
         self, poses: np.ndarray, world: World, state: Any, rng: Any = None, *,
-        residual: np.ndarray | None = None, plant: Plant | None = None,
+        residual: np.ndarray | None = None, plant: Plant | None = None, weights: Any = None,
     ) -> StepResult:
         """One closed-loop control step for a batch: `control` then `advance`.
 
@@ -402,11 +408,20 @@ class Pipeline:
             See `control`.
         plant : Plant, optional
             See `advance`.
+        weights : RewardWeights, optional
+            On the fused path (`formctl.fused`: paper law, noise-free unicycle, Kabsch projection or
+            none, nothing else, and ``fused``), the step's metrics are computed in the same compiled
+            pass and returned in ``StepResult.metrics``; elsewhere ignored.
 
         Returns
         -------
         StepResult
         """
+        if self.fused and residual is None and plant is None:
+            from formctl.fused import fusable, fused_step
+
+            if fusable(self, world):
+                return fused_step(self, poses, world, state, weights)
         u, state, record = self.control(poses, world, state, residual=residual)
         nxt = self.advance(poses, u, world, rng, plant=plant, timings=record.timings)
         return StepResult(nxt, state, record)

@@ -174,7 +174,7 @@ def simulate(
     last = 0
     for k in range(horizon):
         try:
-            res = pipeline.step(poses, world, gstate, rng)
+            res = pipeline.step(poses, world, gstate, rng, weights=weights)
         except StateError as exc:
             raise StateError(f"step {k}: {exc}") from None
         nxt, gstate, rec = res.poses, res.guidance_state, res.record
@@ -195,7 +195,8 @@ def simulate(
             nxt[~active] = poses[~active]
             u[~active] = 0.0
 
-        sm = step_metrics(nxt, u, world, weights)
+        # the fused path measured the step in its own pass; a frozen environment's figures are masked below
+        sm = res.metrics if res.metrics is not None else step_metrics(nxt, u, world, weights)
         err_sum += np.where(active, sm.rms.mean(-1), 0.0)
         reward += np.where(active, sm.reward, 0.0)
         effort += np.where(active, (u**2).sum(-1).mean(-1), 0.0)

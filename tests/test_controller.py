@@ -25,13 +25,21 @@ def world():
     "guidance,filt", [("paper", None), ("paper", "central"), ("virtual", "central"), ("virtual", "decentral")]
 )
 def test_controller_reproduces_simulate(world, guidance, filt):
-    """Fed the poses simulate recorded, the controller returns the controls simulate applied."""
+    """Fed the poses simulate recorded, the controller returns the controls simulate applied (bit for
+    bit on the staged path, which the controller runs; to 1e-12 against the fused path of
+    `formctl.fused`, which simulate takes for the paper law without a filter)."""
     spec = PipelineSpec(guidance=guidance, filter=filt or "none", projection="off")
-    roll = simulate(world, build_pipeline(spec), horizon=60)
+    pipe = build_pipeline(spec)
+    pipe.fused = False
+    roll = simulate(world, pipe, horizon=60)
     ctl = formctl.Controller(world, guidance=guidance, filter=filt)
     ctl.reset(roll.poses[0, 0])
     for k in range(roll.controls.shape[1]):
         np.testing.assert_array_equal(ctl(roll.poses[0, k]), roll.controls[0, k])
+    fast = simulate(world, build_pipeline(spec), horizon=60)
+    ctl.reset(fast.poses[0, 0])
+    for k in range(fast.controls.shape[1]):
+        np.testing.assert_allclose(ctl(fast.poses[0, k]), fast.controls[0, k], rtol=0, atol=1e-12)
 
 
 def test_unbatched_and_batched_calls_agree():
