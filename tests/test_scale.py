@@ -187,3 +187,15 @@ def test_compiled_safe_fraction_equals_the_numpy_reference(seed, spread, size):
     step = rng.normal(0.0, size, poses.shape[:2] + (2,))
     np.testing.assert_array_equal(safe_step_fraction(poses, step, world, PARAMS),
                                   safe_step_fraction(poses, step, world, PARAMS, compiled=False))
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31), m=st.integers(2, 12), spread=st.floats(0.0, 0.8))
+def test_compiled_safe_projection_fractions_equal_the_numpy_reference(seed, m, spread):
+    """The whole `SafeKabschProjection.fractions`, formation rule included, bit for bit."""
+    from formctl.safety.projection import SafeKabschProjection
+
+    world = _worlds(seed % 1000, m)
+    poses = _perturbed(world, np.random.default_rng(seed), spread)
+    proj = SafeKabschProjection()
+    np.testing.assert_array_equal(proj.fractions(poses, world), proj.fractions(poses, world, compiled=False))

@@ -281,3 +281,38 @@ def safe_fraction_kernel(x, y, sx, sy, obs, ws, d_pair, d_obs, r_ws, use_ws, bet
                 bt = min(bt, _limit1(y[b, i] - ws[2] - r_ws, sy[b, i], 1.0))
                 bt = min(bt, _limit1(ws[3] - r_ws - y[b, i], -sy[b, i], 1.0))
             beta[b, i] = bt
+
+
+@njit(cache=True)
+def uniform_group_kernel(x, y, sx, sy, starts, counts, d_group, beta):  # pragma: no cover - compiled
+    """The formation rule of `SafeKabschProjection.fractions`, in place on ``beta (B, N)``: a formation
+    whose centroid, moved by the shortened steps ``beta * (sx, sy)``, breaks a centroid barrier with
+    another formation (``h1 < min(h0, 0)``) takes its members' smallest ``beta`` for all of them."""
+    nb = x.shape[0]
+    nm = starts.shape[0]
+    c0x, c0y, c1x, c1y = np.empty(nm), np.empty(nm), np.empty(nm), np.empty(nm)
+    for b in range(nb):
+        for m in range(nm):
+            ax, ay, bx, by = 0.0, 0.0, 0.0, 0.0
+            for i in range(starts[m], starts[m] + counts[m]):
+                ax += x[b, i]
+                ay += y[b, i]
+                bx += x[b, i] + beta[b, i] * sx[b, i]
+                by += y[b, i] + beta[b, i] * sy[b, i]
+            c0x[m], c0y[m], c1x[m], c1y[m] = ax / counts[m], ay / counts[m], bx / counts[m], by / counts[m]
+        for m in range(nm):
+            worse = False
+            for k in range(nm):
+                if k == m:
+                    continue
+                h0 = np.sqrt((c0x[m] - c0x[k]) ** 2 + (c0y[m] - c0y[k]) ** 2) - d_group
+                h1 = np.sqrt((c1x[m] - c1x[k]) ** 2 + (c1y[m] - c1y[k]) ** 2) - d_group
+                if h1 < min(h0, 0.0):
+                    worse = True
+                    break
+            if worse:
+                low = np.inf
+                for i in range(starts[m], starts[m] + counts[m]):
+                    low = min(low, beta[b, i])
+                for i in range(starts[m], starts[m] + counts[m]):
+                    beta[b, i] = low

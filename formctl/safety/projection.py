@@ -26,8 +26,8 @@ import numpy as np
 
 from formctl.dynamics import OMEGA, THETA, V
 from formctl.errors import ConfigError
-from formctl.kabsch import kabsch_align, validate_alpha
-from formctl.safety._block_kernels import safe_fraction_kernel
+from formctl.kabsch import KabschFit, kabsch_align, validate_alpha
+from formctl.safety._block_kernels import safe_fraction_kernel, uniform_group_kernel
 from formctl.safety.barriers import BarrierParams, group_barrier, obstacle_barrier, pair_barrier, workspace_barrier
 from formctl.world import World
 
@@ -91,13 +91,21 @@ class SafeKabschProjection:
     def __post_init__(self) -> None:
         validate_alpha(self.alpha)
 
-    def fractions(self, poses: np.ndarray, world: World) -> np.ndarray:
-        """The step fraction ``beta (B, N)`` each robot is allowed."""
+    def fractions(self, poses: np.ndarray, world: World, fit: KabschFit | None = None,
+                  compiled: bool = True) -> np.ndarray:
+        """The step fraction ``beta (B, N)`` each robot is allowed (``fit``: the Kabsch fit of ``poses``,
+        when the caller has it; ``compiled=False`` runs the numpy reference of every part)."""
         fs = world.formations
-        fit = kabsch_align(poses, fs)
+        fit = kabsch_align(poses, fs) if fit is None else fit
         step = self.alpha * (fit.slots - poses[..., :2])
-        beta = safe_step_fraction(poses, step, world, self.params)
-        if fs.n_formations > 1:
+        beta = safe_step_fraction(poses, step, world, self.params, compiled=compiled)
+        if fs.n_formations > 1 and compiled and fs.starts is not None:
+            uniform_group_kernel(
+                np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]),
+                np.ascontiguousarray(step[..., 0]), np.ascontiguousarray(step[..., 1]), fs.starts.astype(np.int64),
+                fs.counts.astype(np.int64), world.d_group + self.params.buffer, beta,
+            )
+        elif fs.n_formations > 1:
             d = world.d_group + self.params.buffer
             h0, _ = group_barrier(poses, fs, d)
             moved = poses[..., :2] + beta[..., None] * step
@@ -111,7 +119,7 @@ class SafeKabschProjection:
     def project(self, poses: np.ndarray, world: World) -> np.ndarray:
         """Projected poses ``(B, N, 3)`` (headings unchanged)."""
         fit = kabsch_align(poses, world.formations)
-        beta = self.fractions(poses, world)
+        beta = self.fractions(poses, world, fit)
         out = poses.copy()
         out[..., :2] += (beta * self.alpha)[..., None] * (fit.slots - poses[..., :2])
         return out
