@@ -122,26 +122,34 @@ def main() -> None:
 
 
 def filtered_rollout(batch: int, repeat: int, steps: int = 50) -> None:
-    """Paper guidance at ``batch`` random worlds: unfiltered (Kabsch state projection) against the
-    central filter + safe-state projection, same run; and the safe fraction compiled vs numpy."""
+    """Paper guidance at ``batch`` random worlds, same run: unfiltered (Kabsch state projection) on the
+    fused path and on the staged numpy path, against the central filter + safe-state projection with
+    DAQP (the default backend) and with ``solver="batched"``; and the safe fraction compiled vs numpy."""
     from formctl.generators import random_scenario
     from formctl.safety.barriers import BarrierParams
     from formctl.safety.projection import safe_step_fraction
 
     world = build_world([random_scenario(s % 64) for s in range(batch)])
-    best = {}
-    for name, spec in (("unfiltered", PipelineSpec()), ("filtered", PipelineSpec(filter="central", projection="safe-state"))):
-        pipe = build_pipeline(spec)
-        simulate(world, pipe, horizon=2, record=False)
-        ts = []
-        for _ in range(repeat):
+    filt = dict(filter="central", projection="safe-state")
+    cases = {"unfiltered fused": (PipelineSpec(), True), "unfiltered staged": (PipelineSpec(), False),
+             "filtered daqp": (PipelineSpec(**filt), True), "filtered batched": (PipelineSpec(**filt, solver="batched"), True)}
+    pipes = {}
+    for name, (spec, fused) in cases.items():
+        pipes[name] = build_pipeline(spec)
+        pipes[name].fused = fused
+        simulate(world, pipes[name], horizon=2, record=False)
+    best = dict.fromkeys(cases, np.inf)
+    for _ in range(repeat):  # interleaved, so that a burst of load on the machine hits every case alike
+        for name, pipe in pipes.items():
             t = time.perf_counter()
             simulate(world, pipe, horizon=steps, record=False)
-            ts.append(time.perf_counter() - t)
-        best[name] = min(ts)
-        print(f"rollout B={batch} {name:10s} {best[name]:.3f} s for {steps} steps "
-              f"({batch * world.n_robots * steps / best[name] / 1e6:.2f} M robot-steps/s)", flush=True)
-    print(f"filtered / unfiltered: {best['filtered'] / best['unfiltered']:.2f}x")
+            best[name] = min(best[name], time.perf_counter() - t)
+    for name, sec in best.items():
+        print(f"rollout B={batch} {name:18s} {sec:.3f} s for {steps} steps "
+              f"({batch * world.n_robots * steps / sec / 1e6:.2f} M robot-steps/s)", flush=True)
+    for f in ("filtered daqp", "filtered batched"):
+        print(f"{f} / unfiltered staged: {best[f] / best['unfiltered staged']:.2f}x; "
+              f"/ unfiltered fused: {best[f] / best['unfiltered fused']:.2f}x")
     rng = np.random.default_rng(0)
     poses = world.start.copy()
     poses[..., :2] += rng.normal(0.0, 0.3, poses.shape[:2] + (2,))

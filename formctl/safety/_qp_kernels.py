@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from formctl.safety._kernels import env_rows
+from formctl.safety._kernels import _centroids, env_rows
 
 __all__ = ["project_box_rows", "central_qp_kernel"]
 
@@ -194,6 +194,75 @@ def project_box_rows(v, C, d, nc, lo, hi, x):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _row_score(lhs, tot, hk, gamma, vmax, tol):  # pragma: no cover - compiled
+    """(violated, active) of one row from ``A v`` and ``sum |A|`` (as `env_rows` would judge it)."""
+    bk = -gamma * hk
+    mg = lhs - bk
+    return mg < 0.0, (-vmax * tot < bk) and abs(mg) <= tol
+
+
+@njit(cache=True)
+def _passes(b, x, y, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax, tol,
+            c, s, cx, cy):  # pragma: no cover - compiled
+    """Active needed rows of environment ``b`` at its proposal, or -1 if a row is violated: the rows of
+    `env_rows` from their non-zeros only (the same sums: the dense ones only add zeros)."""
+    n = x.shape[1]
+    act = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx, dy = x[b, i] - x[b, j], y[b, i] - y[b, j]
+            d = np.sqrt(dx * dx + dy * dy)
+            inv = 1.0 / max(d, 1e-12)
+            gx, gy = dx * inv, dy * inv
+            ai, aj = dt * (gx * c[i] + gy * s[i]), -dt * (gx * c[j] + gy * s[j])
+            bad, a = _row_score(0.0 + ai * v[b, i] + aj * v[b, j], 0.0 + abs(ai) + abs(aj), d - d_pair, gamma, vmax, tol)
+            if bad:
+                return -1
+            act += a
+    for i in range(n):
+        for k in range(obs.shape[1]):
+            dx, dy = x[b, i] - obs[b, k, 0], y[b, i] - obs[b, k, 1]
+            d = np.sqrt(dx * dx + dy * dy)
+            inv = 1.0 / max(d, 1e-12)
+            ai = dt * (dx * inv * c[i] + dy * inv * s[i])
+            bad, a = _row_score(0.0 + ai * v[b, i], 0.0 + abs(ai), d - obs[b, k, 2] - d_obs, gamma, vmax, tol)
+            if bad:
+                return -1
+            act += a
+    m = counts.shape[0]
+    for ga in range(m):
+        for gb in range(ga + 1, m):
+            dx, dy = cx[ga] - cx[gb], cy[ga] - cy[gb]
+            d = np.sqrt(dx * dx + dy * dy)
+            inv = 1.0 / max(d, 1e-12)
+            gx, gy = dx * inv, dy * inv
+            lhs, tot = 0.0, 0.0
+            for i in range(n):
+                if group[i] == ga:
+                    ai = dt * (gx * c[i] + gy * s[i]) / counts[ga]
+                elif group[i] == gb:
+                    ai = -dt * (gx * c[i] + gy * s[i]) / counts[gb]
+                else:
+                    continue
+                lhs += ai * v[b, i]
+                tot += abs(ai)
+            bad, a = _row_score(lhs, tot, d - d_group, gamma, vmax, tol)
+            if bad:
+                return -1
+            act += a
+    if use_ws:
+        for i in range(n):
+            for q in range(4):
+                ai = (dt * c[i], -dt * c[i], dt * s[i], -dt * s[i])[q]
+                hk = (x[b, i] - ws[0] - r_ws, ws[1] - r_ws - x[b, i], y[b, i] - ws[2] - r_ws, ws[3] - r_ws - y[b, i])[q]
+                bad, a = _row_score(0.0 + ai * v[b, i], 0.0 + abs(ai), hk, gamma, vmax, tol)
+                if bad:
+                    return -1
+                act += a
+    return act
+
+
+@njit(cache=True)
 def central_qp_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
                       tol, n_rows, out, status, active):  # pragma: no cover - compiled
     """The central filter of every environment: certified speeds ``out (B, N)``, ``status (B,)``
@@ -211,7 +280,21 @@ def central_qp_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_
     lo = np.full(n, -vmax)
     hi = np.full(n, vmax)
     xs = np.empty(n)
+    m = counts.shape[0]
     for b in range(nb):
+        # the common case first: the proposal meets every row (no dense rows needed)
+        for i in range(n):
+            c[i] = np.cos(th[b, i])
+            s[i] = np.sin(th[b, i])
+        cx, cy = _centroids(x[b], y[b], group, counts, m)
+        act = _passes(b, x, y, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax, tol,
+                      c, s, cx, cy)
+        if act >= 0:
+            for i in range(n):
+                out[b, i] = v[b, i]
+            status[b] = 0
+            active[b] = act
+            continue
         A[:, :] = 0.0
         nr = env_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
                       A, h, needed, margin, c, s)
