@@ -63,36 +63,32 @@ def _worlds(seed, m):
     return build_world([cfg, cfg])
 
 
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31), m=st.integers(2, 12), spread=st.floats(0.0, 0.4))
-def test_block_filter_equals_the_dense_filter(seed, m, spread):
-    """Same controls (1e-9), same solved flags and active rows, wherever the dense hard QP holds."""
+def _assert_same_filter(seed, m, spread, ref_filter, got_filter):
+    """Same controls (1e-9), same solved flags and active rows, wherever the reference's hard QP holds."""
     world = _worlds(seed % 1000, m)
     rng = np.random.default_rng(seed)
     poses = _perturbed(world, rng, spread)
     u = rng.uniform(-1.0, 1.0, poses.shape[:2] + (2,)) * world.bounds
-    dense = make_central_filter(block_above=DENSE).filter(poses, u, world)
-    block = make_central_filter(block_above=0).filter(poses, u, world)
-    ok = dense.solved
-    np.testing.assert_allclose(block.controls[ok], dense.controls[ok], rtol=0, atol=1e-9)
-    assert (block.solved == dense.solved).all()
-    assert (block.active[ok] == dense.active[ok]).all()
+    ref = ref_filter.filter(poses, u, world)
+    got = got_filter.filter(poses, u, world)
+    ok = ref.solved
+    np.testing.assert_allclose(got.controls[ok], ref.controls[ok], rtol=0, atol=1e-9)
+    assert (got.solved == ref.solved).all()
+    assert (got.active[ok] == ref.active[ok]).all()
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), m=st.integers(2, 12), spread=st.floats(0.0, 0.4))
+def test_block_filter_equals_the_dense_filter(seed, m, spread):
+    _assert_same_filter(seed, m, spread, make_central_filter(block_above=DENSE), make_central_filter(block_above=0))
 
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**31), m=st.integers(2, 12), spread=st.floats(0.0, 0.4))
 def test_block_filter_batched_backend_equals_daqp(seed, m, spread):
-    """The block QPs through ``solver="batched"`` give DAQP's controls (1e-9), solved flags, active rows."""
-    world = _worlds(seed % 1000, m)
-    rng = np.random.default_rng(seed)
-    poses = _perturbed(world, rng, spread)
-    u = rng.uniform(-1.0, 1.0, poses.shape[:2] + (2,)) * world.bounds
-    ref = make_central_filter("daqp", block_above=0).filter(poses, u, world)
-    got = make_central_filter("batched", block_above=0).filter(poses, u, world)
-    ok = ref.solved
-    np.testing.assert_allclose(got.controls[ok], ref.controls[ok], rtol=0, atol=1e-9)
-    assert (got.solved == ref.solved).all()
-    assert (got.active[ok] == ref.active[ok]).all()
+    """The block QPs through ``solver="batched"`` give DAQP's answers."""
+    _assert_same_filter(seed, m, spread, make_central_filter("daqp", block_above=0),
+                        make_central_filter("batched", block_above=0))
 
 
 @settings(max_examples=15, deadline=None)

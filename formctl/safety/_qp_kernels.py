@@ -67,16 +67,24 @@ def _orthogonalise(Q, R, j, w, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _append(Q, R, j, w, n):  # pragma: no cover - compiled
+    """Make ``w`` column ``j`` of the basis (``Q``, ``R``); False if it depends on the first ``j``."""
+    nrm = _orthogonalise(Q, R, j, w, n)
+    if nrm <= 1e-14:
+        return False
+    R[j, j] = nrm
+    for i in range(n):
+        Q[i, j] = w[i] / nrm
+    return True
+
+
+@njit(cache=True)
 def _rebuild(act, q, C, nc, n, Q, R, w):  # pragma: no cover - compiled
     """Basis of the active normals after a drop; returns False if one became dependent."""
     for j in range(q):
         _normal(act[j], C, nc, n, w)
-        nrm = _orthogonalise(Q, R, j, w, n)
-        if nrm <= 1e-14:
+        if not _append(Q, R, j, w, n):
             return False
-        R[j, j] = nrm
-        for i in range(n):
-            Q[i, j] = w[i] / nrm
     return True
 
 
@@ -169,12 +177,8 @@ def project_box_rows(v, C, d, nc, lo, hi, x):  # pragma: no cover - compiled
                     return False
                 for i in range(n):
                     w[i] = npv[i]
-                nrm = _orthogonalise(Q, R, q, w, n)
-                if nrm <= 1e-14:
+                if not _append(Q, R, q, w, n):
                     return False
-                R[q, q] = nrm
-                for i in range(n):
-                    Q[i, q] = w[i] / nrm
                 act[q] = p
                 u[q] = up
                 in_act[p] = True
