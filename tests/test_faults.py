@@ -336,9 +336,11 @@ def test_sigint_real_signal_early_is_quiet(tmp_path, delay):
     A signal that lands before the interpreter runs any Python code kills the process by
     SIGINT (return code -2 here; a shell reports that as 130 too) without a word.
     """
-    proc = subprocess.Popen([*PY, "run", "paper", "--out", str(tmp_path / "o")], env=ENV, stderr=subprocess.PIPE,
+    # a run long enough to be still going at the latest delay, however fast the machine
+    proc = subprocess.Popen([*PY, "run", "random", "--episodes", "40", "--filter", "central", "--projection",
+                             "safe-state", "--out", str(tmp_path / "o")], env=ENV, stderr=subprocess.PIPE,
                             stdout=subprocess.DEVNULL, text=True, cwd=tmp_path)
-    time.sleep(delay)  # inside the imports of numpy, numba, scipy, ...
+    time.sleep(delay)  # inside the imports of numpy, numba, scipy, ... (or, at the latest, the first batch)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode in (130, -signal.SIGINT) and "Traceback" not in err and len(err.splitlines()) <= 1, err
