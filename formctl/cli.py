@@ -23,6 +23,7 @@ __all__ = ["main", "SUBCOMMANDS"]
 SUBCOMMANDS = (
     "formctl.commands.run",
     "formctl.commands.demo",
+    "formctl.commands.plot",
     "formctl.commands.compare",
     "formctl.commands.train",
     "formctl.commands.eval",

@@ -1,9 +1,11 @@
 """Episode files (`.npz`), `metrics.json`, and atomic writes.
 
-The episode schema is the DESIGN.md contract: ``poses (K+1, N, 3)``, ``controls (K, N, 2)``,
+The episode schema (docs/formats.md): ``poses (K+1, N, 3)``, ``controls (K, N, 2)``,
 ``group (N,)``, ``offsets (N, 2)``, ``goals (M, 2)``, ``obstacles (L, 3)``,
 ``workspace (4,)`` and the scalars ``dt``, ``d_min``, ``d_safe``, ``d_group``,
-``robot_radius``, ``goal_radius``, ``alpha``, ``seed``.
+``robot_radius``, ``goal_radius``, ``alpha``, ``seed``; newer files also hold the
+optional ``names`` (formation names, ``(M,)`` strings) and ``scenario`` (the scenario's name). The
+whole format is described in docs/formats.md.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from formctl.world import World
 
 __all__ = [
     "EPISODE_KEYS",
+    "OPTIONAL_EPISODE_KEYS",
     "atomic_write",
     "atomic_write_text",
     "save_episode",
@@ -38,6 +41,9 @@ EPISODE_KEYS = (
     "poses", "controls", "group", "offsets", "goals", "obstacles", "workspace",
     "dt", "d_min", "d_safe", "d_group", "robot_radius", "goal_radius", "alpha", "seed",
 )
+
+#: Keys newer episode files carry and older ones may lack: formation names ``(M,)`` and scenario name.
+OPTIONAL_EPISODE_KEYS = ("names", "scenario")
 
 
 @contextmanager
@@ -107,6 +113,8 @@ def save_episode(
         "goal_radius": np.float64(world.goal_radius),
         "alpha": np.float64(alpha),
         "seed": np.int64(seed),
+        "names": np.array(world.formations.names, dtype=str),
+        "scenario": np.array(world.names[env] if world.names else "", dtype=str),
     }
     with atomic_write(path) as fh:
         np.savez_compressed(fh, **data)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from formctl.cli import main
-from formctl.io import EPISODE_KEYS, atomic_write_text, load_episode
+from formctl.io import EPISODE_KEYS, OPTIONAL_EPISODE_KEYS, atomic_write_text, load_episode
 
 
 def test_run_writes_design_schema(tmp_path, capsys):
@@ -19,7 +19,8 @@ def test_run_writes_design_schema(tmp_path, capsys):
         assert key in doc["episodes"][0]
         assert set(doc["summary"][key]) >= {"mean", "std"}
     data = load_episode(out / "episode_000.npz")
-    assert set(data) == set(EPISODE_KEYS)
+    assert set(data) == set(EPISODE_KEYS) | set(OPTIONAL_EPISODE_KEYS)
+    assert list(data["names"]) == ["triangle", "square", "x"] and str(data["scenario"]) == "random-5"
     k = doc["episodes"][0]["steps"]
     n = 12
     assert data["poses"].shape == (k + 1, n, 3) and data["controls"].shape == (k, n, 2)

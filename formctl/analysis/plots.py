@@ -10,11 +10,18 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.patches import Circle, Polygon  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Circle, Patch, Polygon  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
 __all__ = [
     "plot_trajectories",
+    "draw_trajectories",
+    "scenario_episode",
+    "formation_names",
+    "formation_colors",
+    "legend_labels",
+    "scene_legend",
     "formation_outline",
     "read_jsonl",
     "jsonl_path",
@@ -27,18 +34,118 @@ __all__ = [
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
-def _scene(episode: Mapping[str, np.ndarray], size: float, dpi: int) -> tuple[plt.Figure, plt.Axes]:
-    """A square figure of the workspace with the obstacles and their dashed safety margins."""
-    xmin, xmax, ymin, ymax = episode["workspace"]
-    fig, ax = plt.subplots(figsize=(size, size), dpi=dpi)
-    ax.set_xlim(xmin, xmax)
-    ax.set_ylim(ymin, ymax)
+def formation_colors(m_count: int) -> list:
+    """One colour for each of ``m_count`` formations: `COLORS` for up to six, then tab10 / tab20, then a cycle of tab20."""
+    if m_count <= len(COLORS):
+        return list(COLORS[:m_count])
+    cmap = plt.get_cmap("tab10" if m_count <= 10 else "tab20")
+    return [cmap(m % cmap.N) for m in range(m_count)]
+
+
+def formation_names(episode: Mapping[str, np.ndarray]) -> list[str]:
+    """The formation names of an episode: its ``names`` entry, else ``formation0``, ``formation1``, ..."""
+    m_count = int(np.asarray(episode["group"]).max()) + 1
+    names = [str(n) for n in np.asarray(episode.get("names", ()), dtype=str).reshape(-1)]
+    return names if len(names) == m_count else [f"formation{m}" for m in range(m_count)]
+
+
+def scenario_episode(cfg) -> dict[str, np.ndarray]:
+    """The episode-file contents (one recorded pose: the start) of the scenario ``cfg``.
+
+    ``cfg`` is a `formctl.scenario.ScenarioConfig`; the result lets every drawing function show
+    a scenario before it is run.
+    """
+    from formctl.world import build_world
+
+    world = build_world(cfg)
+    return {
+        "poses": world.start[:1].copy(),
+        "group": world.group.astype(np.int64),
+        "offsets": world.formations.offsets,
+        "goals": world.goals[0],
+        "obstacles": world.obstacles[0],
+        "workspace": world.workspace,
+        "dt": np.float64(world.dt),
+        "d_safe": np.float64(world.d_safe),
+        "goal_radius": np.float64(world.goal_radius),
+        "robot_radius": np.float64(world.robot_radius),
+        "names": np.array(world.formations.names, dtype=str),
+        "scenario": np.array(cfg.scenario.name, dtype=str),
+    }
+
+
+def _scene(episode: Mapping[str, np.ndarray], size: float, dpi: int, *, legend_title: str | None = None
+           ) -> tuple[plt.Figure, plt.Axes, list]:
+    """The workspace of an episode with everything that does not move, and the legend explaining it.
+
+    Draws the obstacles with their dashed safety margin (``d_safe``), every formation's goal (a
+    star) with the goal radius, and its start centroid (a square, numbered), and puts a legend
+    outside the axes on the right: one entry per formation (colour, number, name, robot count),
+    then the markers. Returns the figure, the axes and the formation colours.
+    """
+    xmin, xmax, ymin, ymax = (float(v) for v in episode["workspace"])
+    group = np.asarray(episode["group"])
+    m_count = int(group.max()) + 1
+    names = formation_names(episode)
+    colors = formation_colors(m_count)
+    aspect = float(np.clip((ymax - ymin) / (xmax - xmin), 0.4, 1.6))
+    ncol = 1 if m_count + 4 <= 14 else 2
+    height = size * min(aspect, 1.0) + 0.6  # room for the title and the x label
+    width = (height - 0.6) / aspect + 0.9 + 2.5 * ncol  # axes, y label, legend columns (8 pt text)
+    fig = plt.figure(figsize=(width, height), dpi=dpi, layout="constrained")
+    ax = fig.add_subplot()
+    pad = 0.02 * max(xmax - xmin, ymax - ymin)
+    ax.set_xlim(xmin - pad, xmax + pad)
+    ax.set_ylim(ymin - pad, ymax + pad)
     ax.set_aspect("equal")
     ax.grid(alpha=0.3)
+    ax.add_patch(plt.Rectangle((xmin, ymin), xmax - xmin, ymax - ymin, fill=False, color="0.2", lw=1))
+    d_safe, goal_r = float(episode["d_safe"]), float(episode["goal_radius"])
     for x, y, r in episode["obstacles"]:
         ax.add_patch(Circle((x, y), r, color="0.35"))
-        ax.add_patch(Circle((x, y), r + float(episode["d_safe"]), fill=False, ls="--", color="0.5"))
-    return fig, ax
+        ax.add_patch(Circle((x, y), r + d_safe, fill=False, ls="--", color="0.45", lw=1))
+    ms = float(np.clip(110 / max(xmax - xmin, ymax - ymin) * size / 7, 5, 11))
+    start_c = np.array([episode["poses"][0, group == m, :2].mean(axis=0) for m in range(m_count)])
+    for m, col in enumerate(colors):
+        gx, gy = episode["goals"][m]
+        ax.add_patch(Circle((gx, gy), goal_r, fill=False, color=col, lw=1.5))
+        ax.plot(gx, gy, marker="*", ms=ms * 1.5, color=col, mec="k", mew=0.6, zorder=5, ls="none")
+        sx, sy = start_c[m]
+        ax.plot(sx, sy, marker="s", ms=ms, color=col, mec="k", mew=0.6, zorder=5, ls="none")
+        if m_count > 1:
+            ax.annotate(str(m + 1), (sx, sy), xytext=(0, ms * 0.9), textcoords="offset points", ha="center",
+                        va="bottom", fontsize=8, fontweight="bold", color="k", zorder=6,
+                        bbox={"boxstyle": "round,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.7})
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    handles = [Line2D([], [], color=col, lw=2.5, label=f"{m + 1} {names[m]} ({int(np.sum(group == m))} robots)")
+               for m, col in enumerate(colors)]
+    handles += [
+        Line2D([], [], marker="s", color="0.6", mec="k", ls="none", ms=8, label="start (formation centroid)"),
+        Line2D([], [], marker="*", color="0.6", mec="k", ls="none", ms=11, label=f"goal, radius {goal_r:g} m"),
+    ]
+    if len(episode["obstacles"]):
+        handles += [
+            Patch(color="0.35", label="obstacle"),
+            Line2D([], [], color="0.45", ls="--", lw=1, label=f"margin d_safe = {d_safe:g} m"),
+        ]
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=8,
+              ncols=ncol, title=legend_title, title_fontsize=8, frameon=False)
+    return fig, ax, colors
+
+
+def legend_labels(fig: plt.Figure) -> list[str]:
+    """The texts of every legend of ``fig`` (figure and axes legends), in order."""
+    legends = list(fig.legends) + [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+    return [t.get_text() for leg in legends for t in leg.get_texts()]
+
+
+def scene_legend(episode: Mapping[str, np.ndarray]) -> list[str]:
+    """The legend entries of ``episode``'s scene (the same in `plot_trajectories` and `animate_episode`)."""
+    fig, _, _ = _scene(episode, size=3, dpi=40)
+    labels = legend_labels(fig)
+    plt.close(fig)
+    return labels
 
 
 def formation_outline(points: np.ndarray) -> np.ndarray:
@@ -51,43 +158,58 @@ def formation_outline(points: np.ndarray) -> np.ndarray:
         return points
 
 
-def plot_trajectories(
-    episode: Mapping[str, np.ndarray], path: str | Path, *, every_s: float = 5.0, title: str | None = None
-) -> Path:
-    """Draw an episode (the `.npz` contents) to a PNG.
+def draw_trajectories(episode: Mapping[str, np.ndarray], *, every_s: float = 5.0, title: str | None = None,
+                      dpi: int = 110) -> plt.Figure:
+    """The figure `plot_trajectories` saves (the caller closes it); see there for ``episode``, ``every_s``,
+    ``title`` and ``dpi``.
+    """
+    poses, group = episode["poses"], np.asarray(episode["group"])
+    dt = float(episode["dt"])
+    fig, ax, colors = _scene(episode, size=7, dpi=dpi)
+    stride = max(1, int(round(every_s / dt)))
+    frames = list(range(0, len(poses), stride))
+    if frames[-1] != len(poses) - 1:
+        frames.append(len(poses) - 1)
+    k_last = len(poses) - 1
+    for m, col in enumerate(colors):
+        idx = np.flatnonzero(group == m)
+        if k_last == 0:  # a scenario before running: the straight line from start to goal
+            c = poses[0, idx, :2].mean(axis=0)
+            ax.annotate("", episode["goals"][m], c, arrowprops={"arrowstyle": "->", "color": col, "lw": 1, "ls": ":",
+                                                                "shrinkA": 4, "shrinkB": 6})
+        for i in idx:
+            ax.plot(poses[:, i, 0], poses[:, i, 1], color=col, lw=0.8, alpha=0.7)
+        for k in frames:
+            pts = formation_outline(poses[k, idx, :2])
+            ax.add_patch(Polygon(pts, closed=True, fill=False, color=col, lw=1.2, alpha=0.4 + 0.6 * k / max(frames[-1], 1)))
+            ax.plot(poses[k, idx, 0], poses[k, idx, 1], "o", color=col, ms=2.5)
+    name = str(episode.get("scenario", "")) if "scenario" in episode else ""
+    if title is None and k_last == 0:
+        title = f"scenario {name}: before running (arrows: start to goal)" if name else "scenario before running"
+    elif title is None:
+        title = f"{name + ': ' if name else ''}{k_last} steps ({k_last * dt:.1f} s); outlines every {stride * dt:.0f} s"
+    ax.set_title(title, fontsize=10)
+    return fig
 
-    Obstacles with their safety margin (dashed), goals with the goal radius, every robot's
-    path coloured by formation, and each formation's outline every ``every_s`` seconds.
+
+def plot_trajectories(
+    episode: Mapping[str, np.ndarray], path: str | Path, *, every_s: float = 5.0, title: str | None = None,
+    dpi: int = 110,
+) -> Path:
+    """Draw an episode (the `.npz` contents, or `scenario_episode` of a scenario) to a PNG.
+
+    Obstacles with their safety margin (dashed), goals with the goal radius, start centroids,
+    every robot's path coloured by formation, and each formation's outline every ``every_s``
+    seconds; a legend names the formations and the markers. An episode of one recorded pose (a
+    scenario before running) shows arrows from each start to its goal instead of paths. ``dpi``
+    sets the resolution (the figure is about 10 x 7 inches).
 
     Returns
     -------
     Path
         The PNG written.
     """
-    poses, group = episode["poses"], episode["group"]
-    dt = float(episode["dt"])
-    fig, ax = _scene(episode, size=7, dpi=110)
-    stride = max(1, int(round(every_s / dt)))
-    frames = list(range(0, len(poses), stride))
-    if frames[-1] != len(poses) - 1:
-        frames.append(len(poses) - 1)
-    for m in range(int(group.max()) + 1):
-        col = COLORS[m % len(COLORS)]
-        idx = np.flatnonzero(group == m)
-        gx, gy = episode["goals"][m]
-        ax.add_patch(Circle((gx, gy), float(episode["goal_radius"]), fill=False, color=col, lw=2))
-        ax.plot(gx, gy, marker="*", ms=14, color=col, mec="k")
-        for i in idx:
-            ax.plot(poses[:, i, 0], poses[:, i, 1], color=col, lw=0.8, alpha=0.7)
-        for k in frames:
-            pts = formation_outline(poses[k, idx, :2])
-            ax.add_patch(Polygon(pts, closed=True, fill=False, color=col, lw=1.2, alpha=0.4 + 0.6 * k / max(frames[-1], 1)))
-            ax.plot(poses[k, idx, 0], poses[k, idx, 1], "o", color=col, ms=3)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    k_last = len(poses) - 1
-    ax.set_title(title or f"{k_last} steps ({k_last * dt:.1f} s); outlines every {stride * dt:.0f} s")
-    return _save(fig, path)
+    return _save(draw_trajectories(episode, every_s=every_s, title=title, dpi=dpi), path)
 
 
 # --------------------------------------------------------------------------- learning curves, animation, bars
@@ -181,8 +303,11 @@ def plot_learning_curves(runs: Mapping[str, str | Path], path: str | Path, *, wi
 def _save(fig: plt.Figure, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path)
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
+        fig.savefig(path)
+    else:  # a scene: crop the margin its equal-aspect axes leave
+        fig.savefig(path, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
     return path
 
@@ -192,24 +317,21 @@ def animate_episode(episode: Mapping[str, np.ndarray], path: str | Path, *, fps:
     """A GIF of an episode (the `.npz` contents) at ``path`` with matplotlib's PillowWriter.
 
     Every ``stride``-th recorded step is a frame, shown at ``fps`` frames per second; each robot
-    shows a ``trail``-step tail and each formation its outline. Returns the GIF written.
+    shows a ``trail``-step tail and each formation its outline; the scene and legend are those of
+    `plot_trajectories`. Returns the GIF written.
     """
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    poses, group = episode["poses"], episode["group"]
+    poses, group = episode["poses"], np.asarray(episode["group"])
     dt = float(episode["dt"])
-    fig, ax = _scene(episode, size=5, dpi=80)
-    m_count = int(group.max()) + 1
-    members = [np.flatnonzero(group == m) for m in range(m_count)]
+    fig, ax, colors = _scene(episode, size=5, dpi=80)
+    members = [np.flatnonzero(group == m) for m in range(len(colors))]
     outlines, dots, tails = [], [], []
-    for m in range(m_count):
-        col = COLORS[m % len(COLORS)]
-        gx, gy = episode["goals"][m]
-        ax.add_patch(Circle((gx, gy), float(episode["goal_radius"]), fill=False, color=col, lw=2))
+    for m, col in enumerate(colors):
         poly = Polygon(np.zeros((3, 2)), closed=True, fill=False, color=col, lw=1.5)
         ax.add_patch(poly)
         outlines.append(poly)
-        (d,) = ax.plot([], [], "o", color=col, ms=4)
+        (d,) = ax.plot([], [], "o", color=col, ms=3)
         dots.append(d)
         tails.append([ax.plot([], [], color=col, lw=0.8, alpha=0.6)[0] for _ in members[m]])
     title = ax.set_title("")
