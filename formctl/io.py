@@ -81,7 +81,7 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 def save_episode(
     path: str | Path, poses: np.ndarray, controls: np.ndarray, world: World, *, env: int = 0, alpha: float, seed: int
 ) -> None:
-    """Write one episode of ``world`` (environment ``env``) in the DESIGN.md schema.
+    """Write one episode of ``world`` (environment ``env``) in the episode schema (docs/formats.md).
 
     Parameters
     ----------

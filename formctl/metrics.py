@@ -1,4 +1,4 @@
-"""Metrics of DESIGN.md as pure, batched functions of poses and controls.
+"""Metrics (definitions: docs/formats.md) as pure, batched functions of poses and controls.
 
 The simulator accumulates these step by step; `episode_metrics` recomputes the same
 figures from a recorded episode, so saved `.npz` files and `metrics.json` always agree.

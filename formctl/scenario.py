@@ -1,6 +1,6 @@
 """Scenario configuration: typed, frozen dataclasses filled from TOML, validated on load.
 
-A `ScenarioConfig` describes one scenario (the TOML contract of DESIGN.md). The presets and the
+A `ScenarioConfig` describes one scenario (the TOML contract, docs/scenario.md). The presets and the
 random generator live in `formctl.generators`; `formctl.world.build_world` compiles scenarios
 into the batched `World` every pipeline stage reads.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,8 @@ __all__ = [
     "CHECKS",
     "TOML_FIELDS",
     "LIMITS",
+    "KEY_SECTIONS",
+    "key_reference",
 ]
 
 #: Size limits of one scenario (a guard against files that would hang or fill memory).
@@ -45,33 +47,42 @@ LIMITS = {
 }
 
 
+def _key(default: Any = MISSING, unit: str = "", doc: str = "") -> Any:
+    """A dataclass field with its unit and meaning in ``metadata`` (rendered by `key_reference`)."""
+    return field(default=default, metadata={"unit": unit, "doc": doc})
+
+
 @dataclass(frozen=True)
 class ScenarioSection:
     """``[scenario]``: name, workspace ``[xmin, xmax, ymin, ymax]`` (m), dt (s), horizon (steps), goal_radius (m)."""
 
-    name: str = "paper"
-    workspace: tuple[float, float, float, float] = (-10.0, 10.0, -10.0, 10.0)
-    dt: float = 0.2
-    horizon: int = 640
-    goal_radius: float = 0.18
+    name: str = _key("paper", "", "label of the scenario in tables, `metrics.json` and plots")
+    workspace: tuple[float, float, float, float] = _key(
+        (-10.0, 10.0, -10.0, 10.0), "m", "`[xmin, xmax, ymin, ymax]`: the rectangle robots must stay in")
+    dt: float = _key(0.2, "s", "control and integration step (forward Euler)")
+    horizon: int = _key(640, "steps", "episode length T; an episode ends earlier when every formation is at its goal")
+    goal_radius: float = _key(0.18, "m", "success radius r_g: a formation has arrived when its centroid is this close "
+                                         "to its goal")
 
 
 @dataclass(frozen=True)
 class RobotsSection:
     """``[robots]``: input bounds v_max (m/s), omega_max (rad/s) and body radius (m)."""
 
-    v_max: float = 1.4
-    omega_max: float = 2.2
-    radius: float = 0.15
+    v_max: float = _key(1.4, "m/s", "bound on the linear speed: -v_max <= v <= v_max (reversing is allowed)")
+    omega_max: float = _key(2.2, "rad/s", "bound on the turn rate: -omega_max <= omega <= omega_max")
+    radius: float = _key(0.15, "m", "body radius of every robot (drawn and recorded; the distances below are "
+                                    "between centres)")
 
 
 @dataclass(frozen=True)
 class SafetySection:
     """``[safety]``: d_min between robot centres, d_safe obstacle margin, d_group centroid separation (m)."""
 
-    d_min: float = 0.30
-    d_safe: float = 0.30
-    d_group: float = 2.5
+    d_min: float = _key(0.30, "m", "smallest allowed distance between two robot centres (closer is a collision)")
+    d_safe: float = _key(0.30, "m", "margin kept from every obstacle's edge (closer is a safety violation)")
+    d_group: float = _key(2.5, "m", "smallest distance between the centroids of two formations, at the start and "
+                                    "between goals")
 
 
 @dataclass(frozen=True)
@@ -82,13 +93,17 @@ class FormationSpec:
     (rad) orients the template and the robots; when omitted it points from start to goal.
     """
 
-    start: tuple[float, float]
-    goal: tuple[float, float]
-    shape: str | None = None
-    offsets: tuple[tuple[float, float], ...] | None = None
-    scale: float = 1.0
-    heading: float | None = None
-    name: str | None = None
+    start: tuple[float, float] = _key(unit="m", doc="`[x, y]` of the formation's centroid at the start")
+    goal: tuple[float, float] = _key(unit="m", doc="`[x, y]` the centroid must reach (within goal_radius)")
+    shape: str | None = _key(None, "", "a built-in template: `triangle` (3 robots, side 1.2 m), `square` (4, side "
+                                       "1.2 m), `x` (5: centre and a square of side 1.6 m); give this or `offsets`")
+    offsets: tuple[tuple[float, float], ...] | None = _key(
+        None, "m", "explicit slots `[[x, y], ...]`, one per robot, in the body frame: +x along the heading, +y to "
+                   "its left (centred on their mean); give this or `shape`")
+    scale: float = _key(1.0, "", "factor applied to the template's offsets")
+    heading: float | None = _key(None, "rad", "orientation of the template and of every robot at the start; "
+                                              "omitted: the direction from start to goal")
+    name: str | None = _key(None, "", "label in plots and messages; omitted: the shape, else `formation{index}`")
 
     def label(self, index: int) -> str:
         """Display name: the given name, else the shape, else ``formation{index}``."""
@@ -109,8 +124,8 @@ class FormationSpec:
 class ObstacleSpec:
     """One ``[[obstacles]]`` entry: circle centre (m) and radius (m)."""
 
-    center: tuple[float, float]
-    radius: float
+    center: tuple[float, float] = _key(unit="m", doc="`[x, y]` of the circle's centre")
+    radius: float = _key(unit="m", doc="radius of the circle")
 
 
 @dataclass(frozen=True)
@@ -179,6 +194,9 @@ def _string(value: Any, where: str) -> str:
     return value
 
 
+_string.describe = "string"  # type: ignore[attr-defined]
+
+
 def _positive_int(value: Any, where: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
         raise ConfigError(f"{where}: expected a positive integer, got {value!r}")
@@ -211,6 +229,7 @@ def _ranged(lo: float, hi: float, *, lo_open: bool = False, unit: str = "") -> C
                               f"{hi:g}]{' ' + unit if unit else ''}")
         return x
 
+    check.describe = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"  # type: ignore[attr-defined]
     return check
 
 
@@ -221,6 +240,7 @@ def _ranged_int(lo: int, hi: int) -> Callable[[Any, str], int]:
             raise ConfigError(f"{where}: {v} is outside [{lo}, {hi}]")
         return v
 
+    check.describe = f"integer in [{lo:,}, {hi:,}]"  # type: ignore[attr-defined]
     return check
 
 
@@ -232,6 +252,7 @@ def _ranged_vector(n: int, bound: float) -> Callable[[Any, str], tuple[float, ..
                 raise ConfigError(f"{where}[{i}]: {x!r} is outside the physical range [-{bound:g}, {bound:g}] m")
         return vec
 
+    check.describe = f"{n} numbers, each in [-{bound:g}, {bound:g}]"  # type: ignore[attr-defined]
     return check
 
 
@@ -245,6 +266,9 @@ def _offsets(value: Any, where: str) -> tuple[tuple[float, float], ...]:
     if len(value) > LIMITS["robots_per_formation"]:
         raise ConfigError(f"{where}: {len(value)} robots, more than the limit of {LIMITS['robots_per_formation']}")
     return tuple(_ranged_vector(2, 1e3)(v, f"{where}[{i}]") for i, v in enumerate(value))  # type: ignore[misc]
+
+
+_offsets.describe = f"1-{LIMITS['robots_per_formation']} pairs, each number in [-1000, 1000]"  # type: ignore[attr-defined]
 
 
 #: Converter-checkers of every scalar and vector field, by section: ``check(value, where)``
@@ -540,3 +564,42 @@ def scenario_to_toml(cfg: ScenarioConfig) -> str:
     for o in cfg.obstacles:
         lines += ["[[obstacles]]", f"center = {val(o.center)}", f"radius = {val(o.radius)}", ""]
     return "\n".join(lines)
+
+
+#: Sections of the TOML file, in order: (table name, dataclass, how often it appears).
+KEY_SECTIONS = (
+    ("scenario", ScenarioSection, "once"),
+    ("robots", RobotsSection, "once"),
+    ("safety", SafetySection, "once"),
+    ("formations", FormationSpec, f"1-{LIMITS['formations']} entries"),
+    ("obstacles", ObstacleSpec, f"0-{LIMITS['obstacles']} entries"),
+)
+
+
+def key_reference() -> str:
+    """The Markdown reference of every scenario TOML key, rendered from the dataclasses.
+
+    One table per section of `KEY_SECTIONS`: key, default (``required`` when there is none),
+    unit, allowed values (from the `CHECKS` checker of the key) and meaning (the field's
+    ``metadata``). docs/scenario.md holds the output; a test keeps them equal.
+    """
+
+    def default(f: Any) -> str:
+        if f.default is MISSING:
+            return "required"
+        if f.default is None:
+            return "(none)"
+        v = f.default
+        return "`" + (f'"{v}"' if isinstance(v, str) else str(list(v) if isinstance(v, tuple) else v)) + "`"
+
+    out = []
+    for section, cls, count in KEY_SECTIONS:
+        header = f"[[{section}]]" if section in ("formations", "obstacles") else f"[{section}]"
+        out += [f"### `{header}` ({count})", "", "| key | default | unit | allowed | meaning |", "|---|---|---|---|---|"]
+        for f in fields(cls):
+            check = CHECKS[section].get(f.name)
+            allowed = getattr(check, "describe", "")
+            out.append(f"| `{f.name}` | {default(f)} | {f.metadata.get('unit') or '-'} | {allowed or '-'} | "
+                       f"{f.metadata.get('doc', '')} |")
+        out.append("")
+    return "\n".join(out)
