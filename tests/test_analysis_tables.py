@@ -91,12 +91,30 @@ def test_verdicts_follow_the_numbers():
     ]
     v = {x.claim.split(" (")[0]: x for x in ablation_verdicts(rows)}
     assert v["Kabsch projection is critical for the geometry"].verdict == "supported"
-    assert v["Kabsch projection is critical for safety"].verdict == "not supported"  # equal collisions
+    # n = 30 cannot detect a medium effect: a claim the numbers do not back is underpowered, not refuted
+    assert v["Kabsch projection is critical for safety"].verdict == "underpowered"  # equal collisions
     assert v["Adaptive gate is essential"].verdict == "supported"
-    assert v["Guidance alone is insufficient"].verdict == "not supported"
+    assert v["Guidance alone is insufficient"].verdict == "underpowered"
     assert v["TD3 outperforms DDPG"].verdict == "skipped"
     rows += [_row("full-residual-td3", [1] * 29 + [0], [0.02] * n, "residual-td3"),
              _row("full-residual-ddpg", [1] * 10 + [0] * 20, [0.02] * n, "residual-ddpg")]
     v = {x.claim.split(" (")[0]: x for x in ablation_verdicts(rows)}
     assert v["TD3 outperforms DDPG"].verdict == "supported"
     assert v["TD3 outperforms DDPG"].p_value < 1e-4
+
+
+def test_power_rule_marks_small_samples_underpowered():
+    from formctl.analysis.tables import judge, required_episodes
+
+    assert required_episodes() == 63  # medium effect (0.5), 80 % power, alpha 0.05
+    assert required_episodes(alpha=0.01) > 63 and required_episodes(effect=0.8) < 63
+    small_a, small_b = _row("a", [1] * 7 + [0], [0.02] * 8), _row("b", [1] * 4 + [0] * 4, [0.02] * 8)
+    big_a, big_b = _row("a", [1] * 90 + [0] * 10, [0.02] * 100), _row("b", [1] * 89 + [0] * 11, [0.02] * 100)
+    assert judge(False, small_a, small_b, "success", p=0.28) == "underpowered"  # n = 8: the case
+    assert judge(True, small_a, small_b, "success", p=0.01) == "supported"
+    assert judge(False, small_a, small_b, "success", p=0.01) == "not supported"  # significant the other way
+    assert judge(False, big_a, big_b, "success", p=1.0) == "not supported"  # n = 100 could have seen it
+    n = 100
+    rows = [_row("full", [1] * 95 + [0] * 5, [0.02] * n), _row("guidance-only", [1] * 94 + [0] * 6, [0.03] * n)]
+    v = {x.claim.split(" (")[0]: x for x in ablation_verdicts(rows)}
+    assert v["Guidance alone is insufficient"].verdict == "not supported"

@@ -87,3 +87,15 @@ def test_progress_moves_within_one_batch(tmp_path, monkeypatch):
     assert main(["run", "--scenario", "random", "--episodes", "6", "--out", str(tmp_path / "r")]) == 0
     assert [n for n, _ in ticks] == [1, 2, 3, 4, 5, 6]
     assert sum(inside for _, inside in ticks) >= 3  # not one jump at the end of the batch
+
+
+def test_compare_without_flags_compares_every_guidance_law():
+    from formctl.commands.compare import DEFAULT_LAWS
+    from formctl.registry import GUIDANCE
+
+    args = build_parser().parse_args(["compare"])
+    assert args.guidance.split(",") == ["paper", "virtual", "nmpc"] == list(DEFAULT_LAWS)
+    assert set(DEFAULT_LAWS) <= set(GUIDANCE)
+    assert 3 <= args.episodes <= 10 and args.scenario == "random"
+    help_text = _subparsers()["compare"].format_help()
+    assert "paper,virtual,nmpc" in help_text and "(default: 5)" in help_text

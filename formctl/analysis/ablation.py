@@ -15,7 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from formctl.analysis.tables import Row, Verdict, compare
+from formctl.analysis.tables import Row, Verdict, compare, judge
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import CheckpointError, ConfigError
 from formctl.sweep.cells import cell_config, evaluate_cell, finished_episodes
@@ -179,7 +179,7 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
     if full and nop:
         fa, fb, p = compare(nop, full, "formation_error")
         ok = fa >= 2 * fb and p < alpha
-        out.append(Verdict(claim, "supported" if ok else "not supported",
+        out.append(Verdict(claim, judge(ok, nop, full, "formation_error", p, alpha),
                            f"form. err {fa:.4f} (no projection) vs {fb:.4f} m (full), x{fa / max(fb, 1e-12):.1f}, "
                            f"Welch p={p:.2g}", p))
     else:
@@ -189,7 +189,7 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
     if full and nop:
         ca_, cb, pc = compare(nop, full, "collisions")
         ok = ca_ > cb and pc < alpha
-        out.append(Verdict(claim, "supported" if ok else "not supported",
+        out.append(Verdict(claim, judge(ok, nop, full, "collisions", pc, alpha),
                            f"collisions/ep {ca_:.2f} (no projection) vs {cb:.2f} (full), Welch p={pc:.2g}", pc))
     else:
         out.append(skipped(claim, "full", "no-projection"))
@@ -199,7 +199,7 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
     if full and nog:
         sa, sb, p = compare(nog, full, "success")
         ok = sa < sb and p < alpha
-        out.append(Verdict(claim, "supported" if ok else "not supported",
+        out.append(Verdict(claim, judge(ok, nog, full, "success", p, alpha),
                            f"success {_pct(sa)} (lambda = 1) vs {_pct(sb)} (gated), Fisher p={p:.2g}", p))
     else:
         out.append(skipped(claim, "full", "no-gate"))
@@ -209,7 +209,7 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
     if full and go:
         sa, sb, p = compare(go, full, "success")
         ok = sa < sb and p < alpha
-        out.append(Verdict(claim, "supported" if ok else "not supported",
+        out.append(Verdict(claim, judge(ok, go, full, "success", p, alpha),
                            f"success {_pct(sa)} (guidance only) vs {_pct(sb)} (full), Fisher p={p:.2g}", p))
     else:
         out.append(skipped(claim, "full", "guidance-only"))
@@ -218,7 +218,7 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
     if full and go:
         ta, tb, p = compare(full, go, "time_to_goal")
         ok = ta < tb and p < alpha
-        out.append(Verdict(claim, "supported" if ok else "not supported",
+        out.append(Verdict(claim, judge(ok, full, go, "time_to_goal", p, alpha),
                            f"time to goal {ta:.1f} s (full) vs {tb:.1f} s (guidance only), over successes, Welch p={p:.2g}",
                            p))
     else:
@@ -237,7 +237,7 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
         sa, sb, p = compare(td3, ddpg, "success")
         ra, rb, pr = compare(td3, ddpg, "reward")
         ok = sa > sb and p < alpha
-        out.append(Verdict(claim, "supported" if ok else "not supported",
+        out.append(Verdict(claim, judge(ok, td3, ddpg, "success", p, alpha),
                            f"success {_pct(sa)} (TD3) vs {_pct(sb)} (DDPG), Fisher p={p:.2g}; "
                            f"reward {ra:.0f} vs {rb:.0f} (p={pr:.2g})", p))
     else:
@@ -249,7 +249,7 @@ def ablation_verdicts(rows: Sequence[Row], condition: str = "nominal", alpha: fl
     if on and off and on is not off:
         va, vb, p = compare(on, off, "safety_violations")
         ok = va < vb and p < alpha
-        out.append(Verdict(claim, "supported" if ok else "not supported",
+        out.append(Verdict(claim, judge(ok, on, off, "safety_violations", p, alpha),
                            f"violations/ep {va:.2f} (central filter) vs {vb:.2f} (none), p={p:.2g}", p))
     else:
         out.append(skipped(claim, "filter-central", "filter-none"))

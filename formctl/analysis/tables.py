@@ -3,7 +3,10 @@
 Statistics are over episodes: mean, sample std (ddof = 1) and a 95 % confidence interval
 of the mean (Student t; Wilson score interval for the success rate, which stays inside
 [0, 1] and is not degenerate at 0 % or 100 %). Verdicts compare two rows with a two-sided
-test at the 5 % level (Fisher's exact test for success rates, Welch's t-test otherwise).
+test at the 5 % level (Fisher's exact test for success rates, Welch's t-test otherwise). A claim
+the test does not back is ``underpowered`` rather than ``not supported`` while its rows have
+fewer episodes than it takes to detect a medium effect (Cohen's d or h = 0.5) with 80 % power:
+63 per row at the 5 % level (`judge`, `required_episodes`).
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,6 +34,10 @@ __all__ = [
     "table_markdown",
     "table_json",
     "verdicts_markdown",
+    "judge",
+    "required_episodes",
+    "EFFECT_OF_INTEREST",
+    "POWER",
     "write_table",
 ]
 
@@ -147,7 +155,8 @@ class Verdict:
     ----------
     claim : str
     verdict : str
-        ``supported``, ``not supported`` or ``skipped``.
+        ``supported``, ``not supported``, ``underpowered`` (not significant, but too few episodes
+        to detect the effect: `judge`) or ``skipped``.
     evidence : str
         The numbers behind it.
     p_value : float or None
@@ -157,6 +166,39 @@ class Verdict:
     verdict: str
     evidence: str
     p_value: float | None = None
+
+
+#: The power rule of `judge`: the smallest effect worth detecting (Cohen's d for means, Cohen's h
+#: for success rates; 0.5 is a "medium" effect) and the power wanted for it.
+EFFECT_OF_INTEREST = 0.5
+POWER = 0.8
+
+
+def required_episodes(alpha: float = 0.05, power: float = POWER, effect: float = EFFECT_OF_INTEREST) -> int:
+    """Episodes per row that detect ``effect`` (Cohen's d or h) with ``power`` in a two-sided test at ``alpha``.
+
+    The normal approximation ``n = ceil(2 (z_{1 - alpha/2} + z_power)^2 / effect^2)``: 63 at the
+    defaults (``alpha`` 0.05, ``power`` 0.8, ``effect`` 0.5).
+    """
+    from scipy.stats import norm
+
+    return math.ceil(2 * (norm.ppf(1 - alpha / 2) + norm.ppf(power)) ** 2 / effect**2)
+
+
+def judge(ok: bool, a: Row, b: Row, key: str, p: float, alpha: float = 0.05) -> str:
+    """The verdict of a claim tested on ``key`` between rows ``a`` and ``b`` with p-value ``p``.
+
+    ``supported`` when the numbers back it (``ok``: the claimed direction and ``p < alpha``);
+    otherwise ``underpowered`` when ``p >= alpha`` and either row has fewer episodes with a value
+    of ``key`` than `required_episodes` (``alpha``), else ``not supported``. A failed claim with
+    a significant result the other way stays ``not supported`` at any size.
+    """
+    if ok:
+        return "supported"
+    n = min(len(a.values(key)), len(b.values(key)))
+    if not (p < alpha) and n < required_episodes(alpha):
+        return "underpowered"
+    return "not supported"
 
 
 def compare(a: Row, b: Row, key: str) -> tuple[float, float, float]:

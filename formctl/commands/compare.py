@@ -32,9 +32,13 @@ from formctl.registry import GUIDANCE
 from formctl.sweep.executor import Cell, raise_failures, run_cells
 from formctl.world import World
 
-__all__ = ["add_parser", "main", "TimedGuidance", "TimedFilter", "COLUMNS", "compare", "compare_cell"]
+__all__ = ["DEFAULT_LAWS", "DEFAULT_EPISODES", "add_parser", "main", "TimedGuidance", "TimedFilter", "COLUMNS", "compare", "compare_cell"]
 
 CONDITIONS = ("nominal", "disturbed")
+
+#: What ``formctl compare`` with no flags runs: every guidance law, a handful of episodes each.
+DEFAULT_LAWS = ("paper", "virtual", "nmpc")
+DEFAULT_EPISODES = 5
 
 #: (key in a comparison row, column title)
 COLUMNS = (
@@ -112,7 +116,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_episode_args(p, default_out="out/compare")
     add_pipeline_args(p)
     add_backend_args(p)
-    p.set_defaults(func=main)
+    # without flags: every guidance law over a handful of episodes (a first look, not a study)
+    p.set_defaults(func=main, guidance=",".join(DEFAULT_LAWS), episodes=DEFAULT_EPISODES)
+    for action in p._actions:
+        if action.dest == "guidance":
+            action.help = "comma list of guidance laws: paper, virtual, nmpc"
 
 
 def _row(doc: dict[str, Any], timed_g: TimedGuidance, timed_f: TimedFilter | None) -> dict[str, Any]:
