@@ -43,6 +43,8 @@ __all__ = [
     "points_along",
     "track_slots",
     "default_track_gain",
+    "resolve_deadlocks",
+    "replan_one",
 ]
 
 
@@ -96,6 +98,16 @@ class VirtualStructureGains:
         Slot-tracking gain, 1/s; ``None`` takes the LQR design (`default_track_gain`).
     align_speed : float
         Below this slot speed the reference heading blends into the robot's own, m/s.
+    deadlock_window : int
+        Steps without ``deadlock_progress`` of progress (a formation short of its goal) after
+        which deadlock resolution acts on it (`resolve_deadlocks`); 0 switches it off. The
+        default (150 steps, 30 s at dt = 0.2 s) lies beyond the episodes that never stall.
+    deadlock_progress : float
+        Decrease of the best remaining path length that counts as progress, m.
+    deadlock_hold : int
+        Steps a lower-priority formation yields once a deadlock is detected.
+    replan_margin : float
+        Planning margin of the re-plan of a stalled formation that nothing blocks, m.
     """
 
     cruise_speed: float = 0.8
@@ -115,6 +127,10 @@ class VirtualStructureGains:
     lookahead: float = 0.2
     track_gain: float | None = None
     align_speed: float = 0.05
+    deadlock_window: int = 150
+    deadlock_progress: float = 0.25
+    deadlock_hold: int = 50
+    replan_margin: float = 0.0
 
 
 @dataclass
@@ -133,6 +149,14 @@ class VirtualStructureState:
         Reference orientation of each template, rad.
     body_velocity : ndarray, shape (B, M, 2)
         Last commanded centroid velocity, m/s.
+    best_remaining : ndarray, shape (B, M), optional
+        Smallest remaining path length seen since the last progress reset, m (deadlock detection).
+    stall : ndarray of int, shape (B, M), optional
+        Steps since the remaining length last fell by ``deadlock_progress``.
+    hold : ndarray of int, shape (B, M), optional
+        Steps left of yielding (0: the formation follows its path).
+
+    The three deadlock fields default to ``None`` (fresh counters on the next command).
     """
 
     paths: np.ndarray
@@ -140,6 +164,9 @@ class VirtualStructureState:
     progress: np.ndarray
     orientation: np.ndarray
     body_velocity: np.ndarray
+    best_remaining: np.ndarray | None = None
+    stall: np.ndarray | None = None
+    hold: np.ndarray | None = None
 
 
 def inflated_radii(world: World, margin: float) -> np.ndarray:
@@ -425,6 +452,111 @@ def obstacle_guard(centroid: np.ndarray, velocity: np.ndarray, world: World, rad
     return velocity
 
 
+def replan_one(world: World, b: int, m: int, start: np.ndarray, margin: float, sides: int = 16) -> np.ndarray:
+    """Path ``(W, 2)`` of formation ``m`` of environment ``b`` from ``start`` to its goal (`plan_paths` for one)."""
+    rho = world.formations.radius()[m]
+    xmin, xmax, ymin, ymax = world.workspace
+    pad = rho + 0.2
+    box = np.array([xmin + pad, xmax - pad, ymin + pad, ymax - pad])
+    return _plan_one(start, world.goals[b, m], world.obstacles[b, :, :2], inflated_radii(world, margin)[b, m], box, sides)
+
+
+def _set_path(state: VirtualStructureState, b: int, m: int, path: np.ndarray) -> VirtualStructureState:
+    """``state`` with formation ``(b, m)``'s path replaced (progress 0), every path padded to a common length."""
+    paths, w = state.paths, state.paths.shape[-2]
+    if len(path) > w:
+        paths = np.concatenate([paths, np.repeat(paths[..., -1:, :], len(path) - w, axis=-2)], axis=-2)
+    else:
+        paths = paths.copy()
+    paths[b, m, : len(path)] = path
+    paths[b, m, len(path):] = path[-1]
+    seg = np.linalg.norm(np.diff(paths, axis=-2), axis=-1)
+    arc = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, -1)], -1)
+    progress = state.progress.copy()
+    progress[b, m] = 0.0
+    return VirtualStructureState(paths, arc, progress, state.orientation, state.body_velocity,
+                                 state.best_remaining, state.stall, state.hold)
+
+
+def resolve_deadlocks(
+    centroid: np.ndarray, velocity: np.ndarray, remaining: np.ndarray, world: World, gains: VirtualStructureGains,
+    state: VirtualStructureState,
+) -> tuple[np.ndarray, VirtualStructureState]:
+    """Detect stalled formations and break the symmetry; body velocity ``(B, M, 2)`` and the next state.
+
+    A formation short of its goal (``remaining > goal_radius``) whose best remaining path length has
+    not fallen by ``deadlock_progress`` for ``deadlock_window`` steps is *stalled*. Then:
+
+    * **Priority.** Every pair of a stalled formation and a neighbour within
+      ``d_group + group_influence + guard`` (centroids) is ranked: the formation with less path
+      left keeps right of way (ties: the lower index), the other *yields* for ``deadlock_hold``
+      steps: it leaves its path, moving away from the neighbours that outrank it with a
+      right-hand bias (90 degrees clockwise of the way to its goal), its approach toward any
+      formation still removed by `group_guard` and toward obstacles by `obstacle_guard`.
+    * **Re-plan.** A stalled formation with no neighbour in reach (blocked by the obstacles, e.g.
+      a path the planner could not find at ``plan_margin``) re-plans from where it stands at
+      ``replan_margin``.
+
+    The counters restart after a yield or a re-plan. Only the guidance changes: the filter and the
+    projection certify every step as before.
+    """
+    g = gains
+    shape = remaining.shape
+    best = np.full(shape, np.inf) if state.best_remaining is None else state.best_remaining
+    stall = np.zeros(shape, dtype=np.int64) if state.stall is None else state.stall
+    hold = np.zeros(shape, dtype=np.int64) if state.hold is None else state.hold
+    short = remaining > world.goal_radius
+    improved = remaining < best - g.deadlock_progress
+    best = np.where(improved | ~short, remaining, best)
+    stall = np.where(improved | ~short | (hold > 0), 0, stall + 1)
+    hold = np.maximum(hold - 1, 0)
+    stalled = short & (stall >= g.deadlock_window)
+    m = shape[1]
+    if stalled.any() and m > 1:
+        dist = np.linalg.norm(centroid[:, :, None] - centroid[:, None], axis=-1)
+        dist[:, np.arange(m), np.arange(m)] = np.inf
+        near = dist < world.d_group + g.group_influence + g.guard
+        idx = np.arange(m)
+        # outranks[b, i, j]: i keeps right of way over j (less path left; ties: lower index).
+        outranks = (remaining[:, :, None] < remaining[:, None, :]) | (
+            (remaining[:, :, None] == remaining[:, None, :]) & (idx[:, None] < idx[None, :]))
+        pair = near & (stalled[:, :, None] | stalled[:, None, :])
+        yields = (pair & outranks.transpose(0, 2, 1)).any(-1) & short
+        hold = np.where(yields & (hold == 0), g.deadlock_hold, hold)
+    else:
+        near = np.zeros(shape + (m,), dtype=bool)
+    alone = stalled & ~near.any(-1) & (hold == 0)
+    nxt = VirtualStructureState(state.paths, state.arclength, state.progress, state.orientation, velocity,
+                                best, stall, hold)
+    for b, j in zip(*np.nonzero(alone)):  # rare: one small graph search per stalled formation
+        nxt = _set_path(nxt, int(b), int(j), replan_one(world, int(b), int(j), centroid[b, j], g.replan_margin))
+    if alone.any():
+        nxt.stall[alone] = 0
+        nxt.best_remaining[alone] = np.inf
+    active = hold > 0
+    if active.any():
+        dist = np.linalg.norm(centroid[:, :, None] - centroid[:, None], axis=-1)
+        dist[:, np.arange(m), np.arange(m)] = np.inf
+        near = dist < world.d_group + g.group_influence + g.guard
+        outranks = (remaining[:, :, None] < remaining[:, None, :]) | (
+            (remaining[:, :, None] == remaining[:, None, :]) & (np.arange(m)[:, None] < np.arange(m)[None, :]))
+        over = near & outranks.transpose(0, 2, 1)  # [b, i, j]: j outranks i and is near
+        away = centroid[:, :, None] - centroid[:, None]
+        away = (over[..., None] * away / np.maximum(dist, 1e-9)[..., None]).sum(2)
+        to_goal = world.goals - centroid
+        to_goal = to_goal / np.maximum(np.linalg.norm(to_goal, axis=-1, keepdims=True), 1e-9)
+        right = np.stack([to_goal[..., 1], -to_goal[..., 0]], -1)
+        d = away + right
+        d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+        vy = g.cruise_speed * d
+        vy = group_guard(centroid, vy, world, g.group_margin, g.guard)
+        vy = obstacle_guard(centroid, vy, world, inflated_radii(world, g.guard_margin), g.guard)
+        velocity = np.where(active[..., None], vy, velocity)
+        nxt.body_velocity = velocity
+        nxt.best_remaining = np.where(active, np.inf, nxt.best_remaining)
+    return velocity, nxt
+
+
 @dataclass(frozen=True)
 class VirtualStructureGuidance:
     """Virtual-structure formation guidance (see the module docstring).
@@ -457,13 +589,20 @@ class VirtualStructureGuidance:
         arc = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, -1)], -1)
         return VirtualStructureState(
             paths=paths, arclength=arc, progress=np.zeros(fit.angle.shape), orientation=fit.angle.copy(),
-            body_velocity=np.zeros(fit.centroid.shape),
+            body_velocity=np.zeros(fit.centroid.shape), best_remaining=np.full(fit.angle.shape, np.inf),
+            stall=np.zeros(fit.angle.shape, dtype=np.int64), hold=np.zeros(fit.angle.shape, dtype=np.int64),
         )
 
     def body_command(
         self, fit: KabschFit, poses: np.ndarray, world: World, state: VirtualStructureState
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Centroid velocity ``(B, M, 2)`` m/s, body rate ``(B, M)`` rad/s and updated progress ``(B, M)``."""
+        return self._body(fit, poses, world, state)[:3]
+
+    def _body(
+        self, fit: KabschFit, poses: np.ndarray, world: World, state: VirtualStructureState
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`body_command` plus the remaining path length ``(B, M)`` m."""
         g = self.gains
         c = fit.centroid
         target, progress, remaining = follow_paths(c, state.paths, state.arclength, state.progress, g.carrot)
@@ -478,7 +617,7 @@ class VirtualStructureGuidance:
         sp = np.linalg.norm(v, axis=-1, keepdims=True)
         v = v * np.minimum(1.0, g.max_body_speed / np.maximum(sp, 1e-9))
         rate = np.clip(g.heading_gain * wrap_angle(state.orientation - fit.angle), -g.max_body_rate, g.max_body_rate)
-        return v, rate, progress
+        return v, rate, progress, remaining
 
     def command(
         self, poses: np.ndarray, world: World, state: VirtualStructureState
@@ -487,8 +626,11 @@ class VirtualStructureGuidance:
         poses = check_poses(poses, world)
         g = self.gains
         fit = kabsch_align(poses, world.formations)
-        v, rate, progress = self.body_command(fit, poses, world, state)
+        v, rate, progress, remaining = self._body(fit, poses, world, state)
+        nxt = VirtualStructureState(state.paths, state.arclength, progress, state.orientation, v,
+                                    state.best_remaining, state.stall, state.hold)
+        if g.deadlock_window > 0:
+            v, nxt = resolve_deadlocks(fit.centroid, v, remaining, world, g, nxt)
         u = track_slots(poses, fit.slots, slot_motion(fit, world, v, rate), self.track_gain(world), g.lookahead,
                         world.v_max, world.omega_max, g.align_speed)
-        nxt = VirtualStructureState(state.paths, state.arclength, progress, state.orientation, v)
         return u, nxt
