@@ -339,6 +339,7 @@ def train(
                disable=None if progress else True)
     t_start = time.perf_counter() - run.wall
     last_eval: dict[str, Any] = {}
+    shown = 0.0  # the bar counts finished episodes; between them its line shows the steps, once a second
 
     def checkpoint() -> None:
         run.wall = time.perf_counter() - t_start
@@ -369,6 +370,9 @@ def train(
                         run.loss_acc[3] += 1
             ended = np.flatnonzero(res.terminated | res.truncated)
             obs = res.obs
+            if progress and time.perf_counter() - shown > 1.0:
+                shown = time.perf_counter()
+                bar.set_postfix_str(f"{run.env_steps} env steps", refresh=True)
             if ended.size:
                 wall = time.perf_counter() - t_start
                 closs = run.loss_acc[0] / run.loss_acc[1] if run.loss_acc[1] else None
