@@ -1,43 +1,58 @@
-"""NMPC formation guidance with casadi: one receding-horizon problem per formation.
+"""NMPC formation guidance with casadi: sequential multiple-shooting MPC, one body per formation.
 
-Each formation's rigid body is a unicycle ``z = [x, y, psi]`` (centroid and direction of
-travel) driven by ``[v, omega]``. Every step, for every environment and formation, the
-problem
+Each formation's rigid body is its centroid ``p`` driven by a velocity ``v`` (the template has
+no nonholonomic constraint; its robots, the unicycles, track their slots with the LQR-designed
+look-ahead law of `formctl.guidance.virtual_structure`). Every step, for every environment and
+formation ``m`` (in priority order), the problem
 
-    min  sum_k q |p_k - ref_k|^2 + r_v v_k^2 + r_w w_k^2 + r_d |u_k - u_{k-1}|^2 + rho (s + s^2)
-    s.t. z_{k+1} = unicycle(z_k, u_k)                          (forward Euler, dt)
-         -v_reverse <= v_k <= v_body, |omega_k| <= omega_body          (input bounds)
-         |p_k - o_l| >= r_l + radius + d_safe + margin - s_l    (inflated obstacles, exact penalty)
-         |p_k - q_{n,k}| >= d_group + margin - s_n, s_n >= 0   (other formations' plans, soft)
-         workspace shrunk by the formation radius              (hard)
+    min  sum_k q_k |p_{k+1} - ref_k|^2 + r_v |v_k|^2 + r_d |v_k - v_{k-1}|^2 + penalties(s)
+    s.t. x_{k+1} = [p_k + dt v_k, v_k]                    (state x = [p, last input])
+         |v_k|^2 <= v_body^2                               (speed bound)
+         |p_{k+1} - o_l|^2 >= (r_l + rho_m + d_safe + margin)^2 - so_{k,l}   (nearest L obstacles)
+         |p_{k+1} - q_{n,k+1}|^2 >= (d_group + group_margin)^2 - s_{k,n}   (nearest K formations)
+         workspace shrunk by the formation radius, so, s >= 0
 
-is solved by IPOPT (single shooting over the inputs). ``ref_k`` are points along the
-visibility-graph path of `formctl.guidance.virtual_structure` at the cruise speed, so the
-NMPC inherits a global route and adds constraint handling and smooth inputs. The problem is
-built once per (obstacle count, formation count) as a parametric ``nlpsol`` and
-warm-started from the shifted previous solution (primal and dual). The other formations
-are predicted by their own previous plans (shifted one step).
+is solved in **multiple shooting** form: states and inputs of every stage are decision variables,
+ordered stage by stage, and every constraint touches one stage only, so the KKT matrix is banded
+and fatrop's Riccati-based interior point (`structure_detection="auto"`) exploits it. IPOPT on the
+very same NLP stays selectable (``NmpcGains(solver="ipopt")``).
 
-Fallback when a solve fails: the remaining shifted previous plan; when none is left, brake
-(``v = 0``). Robots then track their slots with the same LQR-designed look-ahead law as the
-virtual structure.
+Coordination (sequential distributed MPC): the reference ``ref`` of every body is a *joint*
+rollout, over the horizon, of the virtual structure's body law for all formations together (path
+following on the visibility-graph paths, push-and-swirl between formations, guards), so the
+formations' references already avoid each other and resolve head-on encounters with the shared
+rotation sense of the swirl. The NMPCs are then solved in priority order (formation index); each
+keeps separation from the others' predicted centroid paths: the plans solved earlier in this
+step, the previous plans (shifted one step) of the later ones, and the joint rollout for a
+formation without a plan. See ``docs/guidance.md`` for the scheme and its limits.
+
+Compute budget: every solve is capped at ``max_iter`` iterations, and the whole step at
+``step_budget`` seconds of solver time; a body whose solve fails, is unconverged, or is not
+attempted because the budget is spent falls back to the remaining shifted previous plan, and when
+none is left, to the virtual-structure body command. The CBF-QP filter certifies whatever
+comes out.
 """
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from formctl.dynamics import check_poses, wrap_angle
+from formctl.errors import ConfigError
 from formctl.guidance.virtual_structure import (
     VirtualStructureGains,
     default_track_gain,
     follow_paths,
+    group_guard,
     group_push,
+    inflated_radii,
+    obstacle_guard,
     plan_paths,
     points_along,
     slot_motion,
@@ -46,7 +61,12 @@ from formctl.guidance.virtual_structure import (
 from formctl.kabsch import kabsch_align
 from formctl.world import World
 
-__all__ = ["NmpcGains", "NmpcState", "NmpcGuidance", "BodyNmpc", "points_along"]
+__all__ = ["NmpcGains", "NmpcState", "NmpcGuidance", "BodyNmpc", "points_along", "joint_rollout", "SOLVERS"]
+
+#: NLP solvers of the body problem.
+SOLVERS = ("fatrop", "ipopt")
+
+_FAR = 1e3  # where padding obstacles and formations sit, m
 
 
 @dataclass(frozen=True)
@@ -57,203 +77,296 @@ class NmpcGains:
     ----------
     horizon : int
         Prediction steps H (of the world's dt).
-    cruise_speed : float
-        Speed of the reference along the path, m/s.
-    v_body, omega_body : float
-        Body input bounds, m/s and rad/s.
-    v_reverse : float
-        Largest backward body speed, m/s.
-    q, r_v, r_w, r_d : float
-        Weights: reference tracking (1/m^2), speed, turn rate and input change.
-    q_terminal : float
-        Weight of the last predicted point, 1/m^2.
+    v_body : float
+        Bound of the body speed, m/s.
+    q, q_terminal, r_v, r_d : float
+        Weights: reference tracking (1/m^2), last point, speed and input change.
     obstacle_margin : float
-        Clearance beyond formation radius + d_safe in the hard obstacle constraint, m.
+        Clearance beyond formation radius + d_safe in the obstacle constraint, m.
     group_margin : float
-        Clearance beyond d_group in the soft separation constraint, m.
-    slack_weight : float
-        ``rho``: penalty on the separation slack (per m^2 of squared distance).
-    obstacle_slack_weight : float
-        Penalty on the obstacle slack: an exact penalty, so the hard constraint holds
-        whenever it can; the slack only keeps the problem feasible when the body starts
-        inside its (inflated) margin.
-    plan_margin, carrot : float
-        Path planning clearance and pure-pursuit look-ahead of the reference, m.
-    max_ref_shift : float
-        Largest shift of the reference by the inter-formation push, m.
-    yield_zone, yield_retreat, yield_goal_radius : float
-        A formation within ``d_group + yield_zone`` of a higher-priority one that is farther
-        than ``yield_goal_radius`` from its goal aims ``yield_retreat`` back along its path, m.
-    yield_speed : float
-        Rate at which a yielding formation's progress point moves back along its path, m/s.
-    park_clearance : float
-        A body within half the goal radius of its goal, at rest, with no other formation
-        within ``d_group + park_clearance`` (m), is not re-solved (it stays parked).
-    stall_speed, stall_gap : float
-        A body whose planned speed is below ``stall_speed`` (m/s) while its mid-horizon
-        reference is farther than ``stall_gap`` (m) turns to face that reference.
+        Clearance beyond d_group in the separation constraint, m.
+    slack_weight, obstacle_slack_weight : float
+        Exact (L1 + L2) penalties of the separation and obstacle slacks.
+    max_obstacles, max_neighbours : int
+        The body problem sees the nearest L obstacles and K other formations (padded far away
+        when there are fewer): its size does not grow with the layout.
+    solver : str
+        ``"fatrop"`` (structure-exploiting) or ``"ipopt"`` (same NLP).
+    max_iter : int
+        Iteration cap of every solve (0: no solve, always the fallback).
+    step_budget : float or None
+        Solver wall time per control step and environment, s; once spent, the remaining bodies
+        take the fallback. ``None``: no cap.
+    tol : float
+        Solver tolerance.
+    plan_margin : float
+        Path planning clearance, m.
+    reference : VirtualStructureGains
+        The body law rolled out jointly as the reference (cruise speed, carrot, pushes, guards).
     heading_gain, max_body_rate : float
         Template orientation feedback (1/s) and its bound (rad/s).
     lookahead : float
         Slot-tracking look-ahead, m.
     track_gain : float or None
         Slot-tracking gain (1/s); ``None``: the LQR design.
-    max_iter : int
-        IPOPT iteration limit.
+    park_clearance : float
+        A body within half the goal radius of its goal, at rest, with no other formation within
+        ``d_group + park_clearance`` (m), is not re-solved (it stays parked).
     """
 
     horizon: int = 15
-    cruise_speed: float = 0.8
     v_body: float = 1.0
-    v_reverse: float = 0.4
-    omega_body: float = 1.0
     q: float = 1.0
-    r_v: float = 0.05
-    r_w: float = 0.05
-    r_d: float = 0.5
     q_terminal: float = 5.0
+    r_v: float = 0.02
+    r_d: float = 0.5
     obstacle_margin: float = 0.1
-    group_margin: float = 0.15
+    group_margin: float = 0.05
     slack_weight: float = 100.0
     obstacle_slack_weight: float = 1000.0
+    max_obstacles: int = 4
+    max_neighbours: int = 4
+    solver: str = "fatrop"
+    max_iter: int = 60
+    step_budget: float | None = None
+    tol: float = 1e-6
     plan_margin: float = 0.35
-    carrot: float = 0.0
-    max_ref_shift: float = 1.5
-    yield_zone: float = 0.5
-    yield_retreat: float = 1.5
-    yield_goal_radius: float = 0.5
-    yield_speed: float = 0.4
-    park_clearance: float = 1.0
-    stall_speed: float = 0.05
-    stall_gap: float = 0.3
+    reference: VirtualStructureGains = VirtualStructureGains(max_body_speed=1.0)
     heading_gain: float = 0.5
     max_body_rate: float = 0.3
     lookahead: float = 0.2
     track_gain: float | None = None
-    max_iter: int = 100
+    park_clearance: float = 1.0
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> ConfigError:
+            return ConfigError(f"NmpcGains.{name}: {why}, got {getattr(self, name)!r}")
+
+        if self.solver not in SOLVERS:
+            raise bad("solver", f"expected one of {', '.join(SOLVERS)}")
+        for name in ("horizon", "max_iter", "max_obstacles", "max_neighbours"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise bad(name, "expected an integer")
+        if self.horizon < 2:
+            raise bad("horizon", "must be >= 2")
+        if self.max_iter < 0 or self.max_obstacles < 0 or self.max_neighbours < 0:
+            raise bad(next(n for n in ("max_iter", "max_obstacles", "max_neighbours") if getattr(self, n) < 0),
+                      "must be >= 0")
+        if not isinstance(self.reference, VirtualStructureGains):
+            raise bad("reference", "expected VirtualStructureGains")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("solver", "reference", "horizon", "max_iter", "max_obstacles", "max_neighbours"):
+                continue
+            if v is None and f.name in ("step_budget", "track_gain"):
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise bad(f.name, "expected a finite number")
+            if v < 0 or (v == 0 and f.name in ("v_body", "tol", "lookahead")):
+                raise bad(f.name, "must be positive" if f.name in ("v_body", "tol", "lookahead") else "must be >= 0")
 
 
 class BodyNmpc:
-    """The parametric NLP of one formation body, built once.
+    """The parametric multiple-shooting NLP of one formation body, built once.
+
+    Decision vector, stage by stage: ``x_0, u_0, x_1, u_1, ..., x_H`` with ``x_k = [p_k, v_{k-1}]``
+    (4) and ``u_k = [v_k, so_k (L), s_k (K)]``. Parameters: ``x0 (4)``, ``ref (H, 2)``,
+    ``obs (L, 3)`` (centre, inflated radius), ``others (K, H, 2)`` (their centroids at steps
+    1..H), ``box (4)`` and the separation distance.
 
     Parameters
     ----------
     gains : NmpcGains
     n_obstacles, n_others : int
-        Obstacles L and other formations M - 1.
+        L and K.
     dt : float
         Step, s.
+    solver : str, optional
+        Overrides ``gains.solver``.
     """
 
-    def __init__(self, gains: NmpcGains, n_obstacles: int, n_others: int, dt: float) -> None:
-        h, g = gains.horizon, gains
+    NX = 4
+
+    def __init__(self, gains: NmpcGains, n_obstacles: int, n_others: int, dt: float, solver: str | None = None) -> None:
+        g, h = gains, gains.horizon
         self.gains, self.h, self.n_obs, self.n_oth, self.dt = gains, h, n_obstacles, n_others, dt
-        u = ca.SX.sym("u", 2, h)
-        # One slack per constraint and step: a single slack over the horizon would let a body that
-        # starts inside a margin drift deeper at every later step at no extra cost.
-        s = ca.SX.sym("s", n_others * h)
-        so = ca.SX.sym("so", n_obstacles * h)
-        z0 = ca.SX.sym("z0", 3)
+        self.solver_name = solver or gains.solver
+        if self.solver_name not in SOLVERS:
+            raise ConfigError(f"solver: expected one of {', '.join(SOLVERS)}, got {self.solver_name!r}")
+        nx, nu = self.NX, 2 + n_obstacles + n_others
+        self.nu = nu
+        z0 = ca.SX.sym("z0", nx)
         ref = ca.SX.sym("ref", 2, h)
-        obs = ca.SX.sym("obs", 3, n_obstacles)  # x, y, inflated radius
+        obs = ca.SX.sym("obs", 3, n_obstacles)
         oth = ca.SX.sym("oth", 2, h * n_others)
         box = ca.SX.sym("box", 4)
-        u_prev = ca.SX.sym("u_prev", 2)
-        z = z0
-        cost = 0
-        cons, lbg, ubg = [], [], []
         dsep = ca.SX.sym("dsep")
-        last = u_prev
+        xs = [ca.SX.sym(f"x{k}", nx) for k in range(h + 1)]
+        us = [ca.SX.sym(f"u{k}", nu) for k in range(h)]
+        dec, cons, lbg, ubg = [], [], [], []
+        cost = 0
+        self.stage_ng = []
         for k in range(h):
-            v, w = u[0, k], u[1, k]
-            z = ca.vertcat(z[0] + dt * v * ca.cos(z[2]), z[1] + dt * v * ca.sin(z[2]), z[2] + dt * w)
-            e = z[:2] - ref[:, k]
-            cost += (g.q_terminal if k == h - 1 else g.q) * ca.sumsqr(e)
-            cost += g.r_v * v**2 + g.r_w * w**2 + g.r_d * ca.sumsqr(u[:, k] - last)
-            last = u[:, k]
+            x, u = xs[k], us[k]
+            dec += [x, u]
+            n0 = len(lbg)
+            if k == 0:
+                cons.append(x - z0)
+                lbg += [0.0] * nx
+                ubg += [0.0] * nx
+            v, so, s = u[:2], u[2 : 2 + n_obstacles], u[2 + n_obstacles :]
+            pn = x[:2] + dt * v  # p_{k+1}, written in stage-k variables (linear dynamics)
+            cons.append(xs[k + 1] - ca.vertcat(pn, v))  # gap closing
+            lbg += [0.0] * nx
+            ubg += [0.0] * nx
+            cons.append(ca.sumsqr(v))
+            lbg.append(-ca.inf)
+            ubg.append(g.v_body**2)
             for j in range(n_obstacles):
-                cons.append(ca.sumsqr(z[:2] - obs[:2, j]) - obs[2, j] ** 2 + so[k * n_obstacles + j])
+                cons.append(ca.sumsqr(pn - obs[:2, j]) - obs[2, j] ** 2 + so[j])
                 lbg.append(0.0)
                 ubg.append(ca.inf)
             for n in range(n_others):
-                cons.append(ca.sumsqr(z[:2] - oth[:, n * h + k]) - dsep**2 + s[k * n_others + n])
+                cons.append(ca.sumsqr(pn - oth[:, n * h + k]) - dsep**2 + s[n])
                 lbg.append(0.0)
                 ubg.append(ca.inf)
-            cons += [z[0] - box[0], box[1] - z[0], z[1] - box[2], box[3] - z[1]]
+            cons += [pn[0] - box[0], box[1] - pn[0], pn[1] - box[2], box[3] - pn[1]]
             lbg += [0.0] * 4
             ubg += [ca.inf] * 4
-        cost += g.slack_weight * (ca.sum1(s) + ca.sumsqr(s)) if n_others else 0
-        cost += g.obstacle_slack_weight * (ca.sum1(so) + ca.sumsqr(so)) if n_obstacles else 0
-        x = ca.vertcat(ca.vec(u), s, so)
-        p = ca.vertcat(z0, ca.vec(ref), ca.vec(obs), ca.vec(oth), box, u_prev, dsep)
-        self._rollout = ca.Function("body_rollout", [z0, u], [self._states(z0, u, dt)])
-        opts = {
-            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": g.max_iter,
-            "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "expand": True,
-        }
-        self.solver = ca.nlpsol("body_nmpc", "ipopt", {"x": x, "f": cost, "g": ca.vertcat(*cons), "p": p}, opts)
-        self.opts_warm = dict(opts, **{"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-3,
-                                       "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6})
-        self.solver_warm = ca.nlpsol("body_nmpc_warm", "ipopt", {"x": x, "f": cost, "g": ca.vertcat(*cons), "p": p},
-                                     self.opts_warm)
-        n_slack = (n_others + n_obstacles) * h
-        lbx = np.concatenate([np.tile([-g.v_reverse, -g.omega_body], h), np.zeros(n_slack)])
-        ubx = np.concatenate([np.tile([g.v_body, g.omega_body], h), np.full(n_slack, np.inf)])
-        self.lbx, self.ubx, self.lbg, self.ubg = lbx, ubx, np.array(lbg), np.array(ubg)
+            if n_obstacles + n_others:
+                cons.append(u[2:])
+                lbg += [0.0] * (n_obstacles + n_others)
+                ubg += [ca.inf] * (n_obstacles + n_others)
+            self.stage_ng.append(len(lbg) - n0)
+            cost += (g.q_terminal if k == h - 1 else g.q) * ca.sumsqr(pn - ref[:, k])
+            cost += g.r_v * ca.sumsqr(v) + g.r_d * ca.sumsqr(v - x[2:])
+            if n_obstacles:
+                cost += g.obstacle_slack_weight * (ca.sum1(so) + ca.sumsqr(so))
+            if n_others:
+                cost += g.slack_weight * (ca.sum1(s) + ca.sumsqr(s))
+        dec.append(xs[h])
+        x = ca.vertcat(*dec)
+        p = ca.vertcat(z0, ca.vec(ref), ca.vec(obs), ca.vec(oth), box, dsep)
+        nlp = {"x": x, "f": cost, "g": ca.vertcat(*cons), "p": p}
+        self.lbg, self.ubg = np.array(lbg), np.array(ubg)
         self.nx, self.ng = x.shape[0], len(lbg)
-
-    def shift(self, x: np.ndarray) -> np.ndarray:
-        """Shift a decision-variable vector (inputs, separation and obstacle slacks) one step ahead."""
-        h, out, start = self.h, [], 0
-        for width in (2, self.n_oth, self.n_obs):
-            block = x[start : start + width * h]
-            out += [block[width:], block[len(block) - width :]]
-            start += width * h
-        return np.concatenate(out)
-
-    @staticmethod
-    def _states(z0: Any, u: Any, dt: float) -> Any:
-        zs = [z0]
-        z = z0
-        for k in range(u.shape[1]):
-            z = ca.vertcat(z[0] + dt * u[0, k] * ca.cos(z[2]), z[1] + dt * u[0, k] * ca.sin(z[2]), z[2] + dt * u[1, k])
-            zs.append(z)
-        return ca.horzcat(*zs)
+        if self.solver_name == "fatrop":
+            opts = {
+                "expand": True, "print_time": False, "structure_detection": "auto",
+                "equality": [bool(a == b) for a, b in zip(lbg, ubg)],
+                "fatrop": {"print_level": 0, "max_iter": g.max_iter, "tol": g.tol, "mu_init": 1e-1},
+            }
+            self.solver = ca.nlpsol("body_nmpc_fatrop", "fatrop", nlp, opts)
+            self.solver_warm = ca.nlpsol("body_nmpc_fatrop_warm", "fatrop", nlp,
+                                         dict(opts, fatrop=dict(opts["fatrop"], mu_init=1e-2)))
+        else:
+            opts = {
+                "expand": True, "print_time": False,
+                "ipopt": {"print_level": 0, "sb": "yes", "max_iter": g.max_iter, "tol": g.tol, "acceptable_tol": 1e-4},
+            }
+            self.solver = ca.nlpsol("body_nmpc_ipopt", "ipopt", nlp, opts)
+            self.solver_warm = ca.nlpsol("body_nmpc_ipopt_warm", "ipopt", nlp, dict(opts, ipopt=dict(
+                opts["ipopt"], warm_start_init_point="yes", mu_init=1e-3, warm_start_bound_push=1e-6,
+                warm_start_mult_bound_push=1e-6)))
+        self.stride = nx + nu
+        self._u_index = np.concatenate([k * self.stride + nx + np.arange(2) for k in range(h)])
 
     def params(self, z0: np.ndarray, ref: np.ndarray, obs: np.ndarray, others: np.ndarray, box: np.ndarray,
-               u_prev: np.ndarray, d_sep: float) -> np.ndarray:
-        """Pack the parameter vector: ``z0 (3,)``, ``ref (H, 2)``, ``obs (L, 3)``, ``others (M-1, H, 2)``, ``box (4,)``."""
-        return np.concatenate([z0, ref.ravel(), obs.ravel(), others.ravel(), box, u_prev, [d_sep]])
+               d_sep: float) -> np.ndarray:
+        """Pack ``z0 (4,)`` = [p, last v], ``ref (H, 2)``, ``obs (L, 3)``, ``others (K, H, 2)``, ``box (4,)``."""
+        return np.concatenate([z0, ref.ravel(), obs.ravel(), np.asarray(others).reshape(-1), box, [d_sep]])
 
-    def solve(self, p: np.ndarray, x0: np.ndarray | None = None, lam_x: np.ndarray | None = None,
-              lam_g: np.ndarray | None = None) -> dict[str, Any]:
-        """Solve once; warm when ``x0`` and the multipliers are given.
+    def initial_guess(self, z0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """A cold start: the states on the reference, inputs its finite differences (slacks 0)."""
+        h, nx = self.h, self.NX
+        pts = np.vstack([z0[:2], ref])
+        vel = np.diff(pts, axis=0) / self.dt
+        sp = np.linalg.norm(vel, axis=1, keepdims=True)
+        vel = vel * np.minimum(1.0, 0.99 * self.gains.v_body / np.maximum(sp, 1e-9))
+        x = np.zeros(self.nx)
+        prev = z0[2:]
+        for k in range(h + 1):
+            x[k * self.stride : k * self.stride + nx] = np.concatenate([pts[k], prev])
+            if k < h:
+                x[k * self.stride + nx : k * self.stride + nx + 2] = vel[k]
+                prev = vel[k]
+        return x
+
+    def shift(self, x: np.ndarray) -> np.ndarray:
+        """Shift a primal solution one stage ahead (the last input repeated, its state rolled on)."""
+        nx, nu = self.NX, self.nu
+        last_u, last_x = x[-nx - nu : -nx], x[-nx:]
+        nxt = np.concatenate([last_x[:2] + self.dt * last_u[:2], last_u[:2]])
+        return np.concatenate([x[self.stride :], last_u, nxt])
+
+    def shift_duals(self, lam_g: np.ndarray) -> np.ndarray:
+        """Shift constraint multipliers one stage ahead (the initial-state block kept)."""
+        nx, ng = self.NX, self.stage_ng[1]
+        init, rest = lam_g[:nx], lam_g[nx:]
+        return np.concatenate([init, rest[ng:], rest[-ng:]])
+
+    def solve(self, p: np.ndarray, x0: np.ndarray | None = None, lam_g: np.ndarray | None = None) -> dict[str, Any]:
+        """Solve once; warm (smaller barrier start, multipliers) when ``lam_g`` is given.
 
         Returns
         -------
         dict
-            ``u (H, 2)``, ``x``, ``lam_x``, ``lam_g``, ``success`` (bool), ``time`` (s), ``status``.
+            ``u (H, 2)`` body velocities, ``x``, ``lam_g``, ``success`` (bool), ``status``,
+            ``iterations``, ``time`` (s).
         """
         t0 = time.perf_counter()
-        if x0 is not None and lam_x is not None and lam_g is not None:
-            sol = self.solver_warm(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
-                                   lam_x0=lam_x, lam_g0=lam_g)
+        x0 = self.initial_guess(p[: self.NX], p[self.NX : self.NX + 2 * self.h].reshape(self.h, 2)) if x0 is None else x0
+        args = {"x0": x0, "p": p, "lbg": self.lbg, "ubg": self.ubg}
+        if lam_g is not None:
+            sol = self.solver_warm(**args, lam_g0=lam_g)
             stats = self.solver_warm.stats()
         else:
-            x0 = np.zeros(self.nx) if x0 is None else x0
-            sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+            sol = self.solver(**args)
             stats = self.solver.stats()
         x = np.asarray(sol["x"]).ravel()
-        ok = bool(stats["success"]) or stats["return_status"] == "Solved_To_Acceptable_Level"
+        status = stats.get("return_status", "")
+        ok = bool(stats["success"]) or status == "Solved_To_Acceptable_Level"
+        ok = ok and bool(np.isfinite(x).all())
         return {
-            "u": x[: 2 * self.h].reshape(self.h, 2), "x": x, "lam_x": np.asarray(sol["lam_x"]).ravel(),
-            "lam_g": np.asarray(sol["lam_g"]).ravel(), "success": ok, "status": stats["return_status"],
+            "u": x[self._u_index].reshape(self.h, 2), "x": x, "lam_g": np.asarray(sol["lam_g"]).ravel(),
+            "success": ok, "status": status, "iterations": int(stats.get("iter_count", -1)),
             "time": time.perf_counter() - t0,
         }
 
     def predict(self, z0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Predicted body states ``(H+1, 3)`` from ``z0 (3,)`` under ``u (H, 2)``."""
-        return np.asarray(self._rollout(z0, u.T)).T
+        """Predicted centroids ``(H+1, 2)`` from ``z0`` (position first) under velocities ``u (H, 2)``."""
+        return np.vstack([z0[:2], z0[:2] + self.dt * np.cumsum(u, axis=0)])
+
+
+def joint_rollout(centroid: np.ndarray, paths: np.ndarray, arclength: np.ndarray, progress: np.ndarray,
+                  world: World, gains: VirtualStructureGains, steps: int, slow: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """All formations' bodies moved together by the virtual-structure body law for ``steps`` steps.
+
+    Returns the centroids ``(B, M, steps, 2)`` at steps 1..steps and the first velocity
+    ``(B, M, 2)`` (the virtual structure's body command, without its lag slowdown unless ``slow``
+    ``(B, M)`` divides the speed).
+    """
+    radii = inflated_radii(world, gains.guard_margin)
+    c, prog = centroid, progress
+    out, first = [], None
+    for _ in range(steps):
+        target, prog, remaining = follow_paths(c, paths, arclength, prog, gains.carrot)
+        speed = np.minimum(gains.cruise_speed, gains.goal_gain * remaining)
+        if slow is not None:
+            speed = speed / slow
+        to = target - c
+        v = to / np.maximum(np.linalg.norm(to, axis=-1, keepdims=True), 1e-9) * speed[..., None]
+        v = v + group_push(c, world, gains)
+        v = group_guard(c, v, world, gains.group_margin, gains.guard)
+        v = obstacle_guard(c, v, world, radii, gains.guard)
+        sp = np.linalg.norm(v, axis=-1, keepdims=True)
+        v = v * np.minimum(1.0, gains.max_body_speed / np.maximum(sp, 1e-9))
+        first = v if first is None else first
+        c = c + world.dt * v
+        out.append(c)
+    return np.stack(out, 2), first
 
 
 @dataclass
@@ -264,33 +377,39 @@ class NmpcState:
     ----------
     paths, arclength, progress, orientation
         As in `VirtualStructureState`.
-    heading : ndarray, shape (B, M)
-        Body direction of travel psi, rad.
     plans : ndarray, shape (B, M, H, 2)
-        Last input plans ``[v, omega]``.
+        Last body velocity plans, m/s.
     predicted : ndarray, shape (B, M, H+1, 2)
-        Last predicted centroid paths, m.
+        Last predicted centroid paths (steps 0..H from when they were made), m.
     warm : list of list of dict or None
-        Last primal/dual solution per environment and formation.
+        Last solution per environment and formation.
     age : ndarray of int, shape (B, M)
         Steps since the plan in ``plans`` was computed (fallback bookkeeping).
+    velocity : ndarray, shape (B, M, 2)
+        Last commanded body velocity, m/s.
     solve_times : list of float
         Wall time of every solve, s.
     failures : int
-        Number of failed solves so far.
+        Solves that failed or were not converged.
+    skipped : int
+        Bodies not solved because the step budget was spent (or ``max_iter = 0``).
+    fallbacks : ndarray of int, shape (2,)
+        Steps served by the shifted plan and by the virtual-structure command.
     """
 
     paths: np.ndarray
     arclength: np.ndarray
     progress: np.ndarray
     orientation: np.ndarray
-    heading: np.ndarray
     plans: np.ndarray
     predicted: np.ndarray
     warm: list
     age: np.ndarray
+    velocity: np.ndarray
     solve_times: list = field(default_factory=list)
     failures: int = 0
+    skipped: int = 0
+    fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))
 
 
 @dataclass
@@ -309,11 +428,21 @@ class NmpcGuidance:
     name: str = "nmpc"
     _problems: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
-    def problem(self, world: World) -> BodyNmpc:
+    def __post_init__(self) -> None:
+        if not isinstance(self.gains, NmpcGains):
+            raise ConfigError(f"NmpcGuidance.gains: expected NmpcGains, got {type(self.gains).__name__}")
+
+    def sizes(self, world: World) -> tuple[int, int]:
+        """Obstacles L and other formations K the body problems of ``world`` see."""
+        return (min(world.obstacles.shape[1], self.gains.max_obstacles),
+                min(world.formations.n_formations - 1, self.gains.max_neighbours))
+
+    def problem(self, world: World, solver: str | None = None) -> BodyNmpc:
         """The (cached) parametric NLP for ``world``'s obstacle and formation counts."""
-        key = (world.obstacles.shape[1], world.formations.n_formations - 1, float(world.dt))
+        n_obs, n_oth = self.sizes(world)
+        key = (n_obs, n_oth, float(world.dt), solver or self.gains.solver)
         if key not in self._problems:
-            self._problems[key] = BodyNmpc(self.gains, key[0], key[1], key[2])
+            self._problems[key] = BodyNmpc(self.gains, n_obs, n_oth, float(world.dt), key[3])
         return self._problems[key]
 
     def reset(self, world: World, poses: np.ndarray) -> NmpcState:
@@ -324,112 +453,120 @@ class NmpcGuidance:
         paths = plan_paths(world, fit.centroid, g.plan_margin)
         seg = np.linalg.norm(np.diff(paths, axis=-2), axis=-1)
         arc = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, -1)], -1)
-        first = paths[:, :, 1] - paths[:, :, 0]
-        heading = np.arctan2(first[..., 1], first[..., 0])
         b, m = fit.angle.shape
-        self.problem(world)
+        if g.max_iter > 0:
+            self.problem(world)
         return NmpcState(
-            paths=paths, arclength=arc, progress=np.zeros((b, m)), orientation=fit.angle.copy(), heading=heading,
+            paths=paths, arclength=arc, progress=np.zeros((b, m)), orientation=fit.angle.copy(),
             plans=np.zeros((b, m, g.horizon, 2)), predicted=np.repeat(fit.centroid[:, :, None], g.horizon + 1, 2),
             warm=[[None] * m for _ in range(b)], age=np.full((b, m), g.horizon, dtype=np.int64),
+            velocity=np.zeros((b, m, 2)),
         )
 
     def command(self, poses: np.ndarray, world: World, state: NmpcState) -> tuple[np.ndarray, NmpcState]:
         """Proposed controls ``(B, N, 2)`` (m/s, rad/s) and the next state."""
         poses = check_poses(poses, world)
         g, h = self.gains, self.gains.horizon
-        prob = self.problem(world)
         fit = kabsch_align(poses, world.formations)
         c = fit.centroid
-        _, progress, _ = follow_paths(c, state.paths, state.arclength, state.progress, g.carrot)
-        s = progress[..., None] + g.cruise_speed * world.dt * np.arange(1, h + 1)
-        # Priority rule: a formation near a higher-priority (lower index) one that is still on its
-        # way backs off along its own path (known to be free), so pinned pairs cannot deadlock.
-        dist = np.linalg.norm(c[:, :, None] - c[:, None], axis=-1)
-        moving = np.linalg.norm(c - world.goals, axis=-1) > g.yield_goal_radius
-        m_n = c.shape[1]
-        higher = np.tril(np.ones((m_n, m_n), dtype=bool), -1)  # [m, n]: n has priority over m
-        yielding = (higher & (dist < world.d_group + g.yield_zone) & moving[:, None, :]).any(-1)
-        # While yielding, the progress point itself moves back, so the body keeps clearing the way.
-        progress = np.where(yielding, np.maximum(state.progress - g.yield_speed * world.dt, 0.0), progress)
-        back = np.maximum(progress - g.yield_retreat, 0.0)[..., None] + np.zeros(h)
-        s = np.where(yielding[..., None], back, s)
-        ref = points_along(state.paths, state.arclength, s)
-        # The virtual structure's push-and-swirl between formations bends the reference, so two
-        # bodies that meet head on slide past each other instead of waiting on each other forever.
-        push = group_push(c, world, VirtualStructureGains(cruise_speed=g.cruise_speed))
-        shift = push[:, :, None, :] * (world.dt * np.arange(1, h + 1))[:, None]
-        norm = np.linalg.norm(shift, axis=-1, keepdims=True)
-        ref = ref + shift * np.minimum(1.0, g.max_ref_shift / np.maximum(norm, 1e-9))
+        b_n, m_n = c.shape[:2]
+        lag = np.sqrt(((poses[..., :2] - fit.slots) ** 2).sum(-1))
+        slow = 1.0 + g.reference.lag_slowdown * (lag[:, :, None] * world.formations.onehot).max(1)
+        ref, vs_velocity = joint_rollout(c, state.paths, state.arclength, state.progress, world, g.reference, h, slow)
+        _, progress, _ = follow_paths(c, state.paths, state.arclength, state.progress, g.reference.carrot)
+        # Everyone's prediction at steps 1..H: the previous plans shifted one step; the joint
+        # rollout for a formation without a live plan. Overwritten as this step's plans come in.
+        shifted = np.concatenate([state.predicted[:, :, 2:], np.repeat(state.predicted[:, :, -1:], 2, 2)], 2)
+        live = (state.age == 0)[..., None, None]
+        pred = np.where(live, shifted[:, :, :h], ref)
         rho = world.formations.radius()
-        obs = world.obstacles.copy()
-        inflate = rho[None, :, None] + world.d_safe + g.obstacle_margin  # (1, M, 1)
+        inflate = rho[:, None] + world.d_safe + g.obstacle_margin  # (M, 1)
         xmin, xmax, ymin, ymax = world.workspace
-        # Other formations are predicted by their own previous plans, shifted one step.
-        pred = np.concatenate([state.predicted[:, :, 2:], np.repeat(state.predicted[:, :, -1:], 2, 2)], 2)
-        b_n = c.shape[0]
-        # The body's heading is a modelling choice (its robots can turn in place): a body that has
-        # stalled with its reference behind it turns to face the reference instead of staying
-        # wedged in the saddle point v = 0 of the unicycle model.
-        to_ref = ref[:, :, h // 2] - c
-        stalled = (np.abs(state.plans[..., 0, 0]) < g.stall_speed) & (np.linalg.norm(to_ref, axis=-1) > g.stall_gap)
-        heading = np.where(stalled, np.arctan2(to_ref[..., 1], to_ref[..., 0]), state.heading)
+        dist = np.linalg.norm(c[:, :, None] - c[:, None], axis=-1) + np.where(np.eye(m_n, dtype=bool), np.inf, 0.0)
+        near = dist < world.d_group + g.park_clearance
+        parked = ((np.linalg.norm(c - world.goals, axis=-1) < 0.5 * world.goal_radius)
+                  & (np.linalg.norm(state.velocity, axis=-1) < 1e-2) & ~near.any(-1))
+        n_obs, n_oth = self.sizes(world)
+        prob = self.problem(world) if g.max_iter > 0 else None
         body = np.zeros((b_n, m_n, 2))
-        new_plans = state.plans.copy()
-        new_pred = state.predicted.copy()
-        age = state.age + 1
-        # A body parked on its goal with no formation near needs no solve: it stays put.
-        near = dist + np.where(np.eye(m_n, dtype=bool), np.inf, 0.0) < world.d_group + g.park_clearance
-        parked = (
-            (np.linalg.norm(c - world.goals, axis=-1) < 0.5 * world.goal_radius)
-            & (np.abs(state.plans[..., 0, 0]) < 1e-2) & (state.age == 0) & ~near.any(-1)
-        )
+        new_plans, new_pred, age = state.plans.copy(), state.predicted.copy(), state.age + 1
+        d_sep = world.d_group + g.group_margin
         for b in range(b_n):  # one NLP per environment and formation is inherent to NMPC
-            for m in range(m_n):
+            spent = 0.0
+            obs_b = world.obstacles[b]
+            for m in range(m_n):  # priority order: earlier formations publish their new plans first
                 if parked[b, m]:
-                    new_plans[b, m] = 0.0
-                    new_pred[b, m] = c[b, m]
-                    age[b, m] = 0
+                    new_plans[b, m], new_pred[b, m], age[b, m] = 0.0, c[b, m], 0
+                    pred[b, m] = c[b, m]
                     state.warm[b][m] = None
                     continue
-                z0 = np.array([c[b, m, 0], c[b, m, 1], heading[b, m]])
-                o = np.column_stack([obs[b, :, :2], obs[b, :, 2] + inflate[0, m, 0]])
-                others = np.delete(pred[b], m, axis=0)[:, :h]
-                box = np.array([xmin + rho[m], xmax - rho[m], ymin + rho[m], ymax - rho[m]])
-                u_prev = state.plans[b, m, 0] if state.age[b, m] == 0 else np.zeros(2)
-                p = prob.params(z0, ref[b, m], o, others, box, u_prev, world.d_group + g.group_margin)
-                w = state.warm[b][m] if self.warm_start else None
-                if w is not None:
-                    x0 = prob.shift(w["x"])
-                    lam_x = prob.shift(w["lam_x"])
-                    blk = prob.ng // h
-                    lam_g = np.concatenate([w["lam_g"][blk:], w["lam_g"][-blk:]])
-                    sol = prob.solve(p, x0, lam_x, lam_g)
+                budget_left = g.step_budget is None or spent < g.step_budget
+                sol = None
+                if prob is not None and budget_left:
+                    z0 = np.concatenate([c[b, m], state.velocity[b, m]])
+                    o = self._nearest_obstacles(obs_b, c[b, m], inflate[m, 0], n_obs)
+                    others = self._nearest_others(pred[b], c[b], m, n_oth)
+                    box = np.array([xmin + rho[m], xmax - rho[m], ymin + rho[m], ymax - rho[m]])
+                    p = prob.params(z0, ref[b, m], o, others, box, d_sep)
+                    w = state.warm[b][m] if self.warm_start else None
+                    if w is not None and w["key"] == (n_obs, n_oth):
+                        sol = prob.solve(p, prob.shift(w["x"]), prob.shift_duals(w["lam_g"]))
+                    else:
+                        sol = prob.solve(p)
+                    spent += sol["time"]
+                    state.solve_times.append(sol["time"])
+                    if not sol["success"]:
+                        state.failures += 1
                 else:
-                    sol = prob.solve(p)
-                state.solve_times.append(sol["time"])
-                if sol["success"]:
-                    plan = sol["u"]
-                    new_plans[b, m] = plan
-                    age[b, m] = 0
-                    new_pred[b, m] = prob.predict(z0, plan)[:, :2]
-                    state.warm[b][m] = sol
-                    u0 = plan[0]
-                else:
-                    state.failures += 1
-                    state.warm[b][m] = None
-                    # Fallback: the next input of the shifted previous plan, else brake.
-                    u0 = state.plans[b, m, age[b, m]] if age[b, m] < h else np.zeros(2)
-                body[b, m] = u0
-        v = body[..., 0, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
-        heading = wrap_angle(heading + world.dt * body[..., 1])
+                    state.skipped += 1
+                if sol is not None and sol["success"]:
+                    new_plans[b, m], age[b, m] = sol["u"], 0
+                    new_pred[b, m] = prob.predict(z0, sol["u"])
+                    pred[b, m] = new_pred[b, m, 1:]
+                    state.warm[b][m] = dict(sol, key=(n_obs, n_oth))
+                    body[b, m] = sol["u"][0]
+                    continue
+                state.warm[b][m] = None
+                if age[b, m] < h:  # fallback 1: the next input of the shifted previous plan
+                    body[b, m] = state.plans[b, m, age[b, m]]
+                    state.fallbacks[0] += 1
+                else:  # fallback 2: the virtual-structure body command
+                    body[b, m] = vs_velocity[b, m]
+                    new_pred[b, m] = np.vstack([c[b, m], ref[b, m]])
+                    pred[b, m] = ref[b, m]
+                    state.fallbacks[1] += 1
         rate = np.clip(g.heading_gain * wrap_angle(state.orientation - fit.angle), -g.max_body_rate, g.max_body_rate)
         gain = g.track_gain if g.track_gain is not None else default_track_gain(float(world.dt), float(g.lookahead))
-        u = track_slots(poses, fit.slots, slot_motion(fit, world, v, rate), gain, g.lookahead, world.v_max,
-                        world.omega_max)
+        u = track_slots(poses, fit.slots, slot_motion(fit, world, body, rate), gain, g.lookahead, world.v_max,
+                        world.omega_max, g.reference.align_speed)
         nxt = NmpcState(
             paths=state.paths, arclength=state.arclength, progress=progress, orientation=state.orientation,
-            heading=heading, plans=new_plans, predicted=new_pred, warm=state.warm, age=age,
-            solve_times=state.solve_times, failures=state.failures,
+            plans=new_plans, predicted=new_pred, warm=state.warm, age=age, velocity=body,
+            solve_times=state.solve_times, failures=state.failures, skipped=state.skipped, fallbacks=state.fallbacks,
         )
         return u, nxt
+
+    @staticmethod
+    def _nearest_obstacles(obs: np.ndarray, c: np.ndarray, inflate: float, n: int) -> np.ndarray:
+        """The ``n`` obstacles ``(n, 3)`` with the nearest inflated edge, radius inflated (padded far away)."""
+        out = np.tile([_FAR, _FAR, 0.0], (n, 1))
+        if n == 0 or len(obs) == 0:
+            return out
+        gap = np.linalg.norm(obs[:, :2] - c, axis=1) - obs[:, 2]
+        idx = np.argsort(gap, kind="stable")[:n]
+        out[: len(idx)] = np.column_stack([obs[idx, :2], obs[idx, 2] + inflate])
+        return out
+
+    @staticmethod
+    def _nearest_others(pred: np.ndarray, c: np.ndarray, m: int, n: int) -> np.ndarray:
+        """Predicted paths ``(n, H, 2)`` of the ``n`` formations nearest to ``m`` (padded far away)."""
+        h = pred.shape[1]
+        out = np.full((n, h, 2), _FAR)
+        if n == 0:
+            return out
+        d = np.linalg.norm(c - c[m], axis=1)
+        d[m] = np.inf
+        idx = np.argsort(d, kind="stable")[:n]
+        idx = idx[np.isfinite(d[idx])]
+        out[: len(idx)] = pred[idx]
+        return out
