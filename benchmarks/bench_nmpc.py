@@ -1,10 +1,12 @@
-"""NMPC per-formation solve time: warm start against cold start, measured in the same run.
+"""NMPC per-formation solve time: fatrop against IPOPT on the same body problems, in the same run.
 
-Runs the NMPC guidance in closed loop (no filter, no projection) on the paper preset and a
-few random scenarios. Every solve is done twice on the identical parameter vector: cold
-(zero initial guess, no multipliers) and warm (shifted previous primal and dual solution,
-the one the controller uses). Prints the median and 99th percentile of each and their ratio.
-Run it on one core::
+Runs the NMPC guidance (fatrop, the default) in closed loop (no filter, no projection) on the
+paper preset and a few random scenarios. Every body problem the controller solves is solved
+again on the identical parameter vector by: fatrop cold (the reference-following initial guess),
+IPOPT cold (same guess) and IPOPT warm (the controller's shifted primal and dual guess).
+Prints the median and 99th percentile solve time of each, failures, and the largest difference
+between the fatrop and IPOPT plans. ``--record FILE`` keeps some instances (parameters and
+both solutions) for the tests. Run it on one core::
 
     OMP_NUM_THREADS=1 taskset -c 0 python benchmarks/bench_nmpc.py [--steps 150] [--random 2]
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -28,30 +31,42 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=150, help="closed-loop steps per scenario")
     ap.add_argument("--random", type=int, default=2, help="random scenarios besides the paper preset")
+    ap.add_argument("--record", type=Path, help="save every 25th instance (p, fatrop and IPOPT u) to this .npz")
     args = ap.parse_args()
 
     guidance = NmpcGuidance()
-    warm_t: list[float] = []
-    cold_t: list[float] = []
-    cold_fail = warm_fail = 0
+    times: dict[str, list[float]] = {k: [] for k in ("fatrop warm", "fatrop cold", "ipopt cold", "ipopt warm")}
+    fails = dict.fromkeys(times, 0)
+    diffs: list[float] = []
+    costs: list[tuple[float, float]] = []
+    rec: dict[str, list] = {"p": [], "u_fatrop": [], "u_ipopt": []}
     cfgs = [paper_scenario()] + [random_scenario(s) for s in range(args.random)]
     t0 = time.perf_counter()
     for cfg in cfgs:
         world = build_world(cfg)
         prob = guidance.problem(world)
+        ref = guidance.problem(world, solver="ipopt")
         solve = prob.solve
 
-        def timed(p, x0=None, lam_x=None, lam_g=None, _solve=solve):
-            nonlocal cold_fail, warm_fail
-            cold = _solve(p)
-            cold_t.append(cold["time"])
-            cold_fail += not cold["success"]
-            if x0 is None:
-                return cold
-            warm = _solve(p, x0, lam_x, lam_g)
-            warm_t.append(warm["time"])
-            warm_fail += not warm["success"]
-            return warm
+        def timed(p, x0=None, lam_g=None, _solve=solve, _ref=ref):
+            used = _solve(p, x0, lam_g)
+            runs = {"fatrop warm" if lam_g is not None else "fatrop cold": used}
+            if lam_g is not None:
+                runs["fatrop cold"] = _solve(p)
+                runs["ipopt warm"] = _ref.solve(p, x0, lam_g)
+            runs["ipopt cold"] = _ref.solve(p)
+            for k, r in runs.items():
+                times[k].append(r["time"])
+                fails[k] += not r["success"]
+            a, b = runs["fatrop cold"], runs["ipopt cold"]
+            if a["success"] and b["success"]:
+                diffs.append(float(np.abs(a["u"] - b["u"]).max()))
+                costs.append((a["cost"], b["cost"]))
+                if len(diffs) % 25 == 1:
+                    rec["p"].append(p)
+                    rec["u_fatrop"].append(a["u"])
+                    rec["u_ipopt"].append(b["u"])
+            return used
 
         prob.solve = timed
         try:
@@ -59,14 +74,32 @@ def main() -> None:
         finally:
             prob.solve = solve
     wall = time.perf_counter() - t0
-    w, c = np.asarray(warm_t) * 1e3, np.asarray(cold_t) * 1e3
-    print(f"NMPC body problem: horizon {guidance.gains.horizon}, {len(cfgs)} scenarios x {args.steps} steps, "
-          f"{len(c)} solves ({wall:.0f} s)")
-    print(f"{'start':<6} {'median ms':>10} {'p99 ms':>8} {'failed':>7}")
-    print(f"{'cold':<6} {np.median(c):10.2f} {np.percentile(c, 99):8.2f} {cold_fail:7d}")
-    print(f"{'warm':<6} {np.median(w):10.2f} {np.percentile(w, 99):8.2f} {warm_fail:7d}")
-    print(f"cold / warm median ratio: {np.median(c) / np.median(w):.2f}x; "
-          f"p99 ratio {np.percentile(c, 99) / np.percentile(w, 99):.2f}x (aim: warm median < 20 ms per formation)")
+    g = guidance.gains
+    print(f"NMPC body problem (multiple shooting, H = {g.horizon}, L <= {g.max_obstacles} obstacles, "
+          f"K <= {g.max_neighbours} neighbours): {len(cfgs)} scenarios x {args.steps} steps, "
+          f"{len(times['ipopt cold'])} body problems ({wall:.0f} s)")
+    print(f"{'solver / start':<14} {'median ms':>10} {'p99 ms':>8} {'failed':>7} {'solves':>7}")
+    for k, v in times.items():
+        ms = np.asarray(v) * 1e3
+        if len(ms):
+            print(f"{k:<14} {np.median(ms):10.2f} {np.percentile(ms, 99):8.2f} {fails[k]:7d} {len(ms):7d}")
+    fw, iw = np.asarray(times["fatrop warm"]), np.asarray(times["ipopt warm"])
+    ic = np.asarray(times["ipopt cold"])
+    print(f"ipopt warm / fatrop warm: median {np.median(iw) / np.median(fw):.2f}x, "
+          f"p99 {np.percentile(iw, 99) / np.percentile(fw, 99):.2f}x; ipopt cold / fatrop warm median "
+          f"{np.median(ic) / np.median(fw):.2f}x (aim: fatrop warm median <= 5 ms, p99 <= 15 ms)")
+    d = np.asarray(diffs)
+    print(f"fatrop vs IPOPT plans (both cold, both converged, {len(d)} problems): max |du| = {d.max():.2e} m/s, "
+          f"99th percentile {np.percentile(d, 99):.2e}; {np.mean(d <= 1e-4):.1%} agree to 1e-4 m/s")
+    f = np.asarray(costs)[d > 1e-4]
+    if len(f):  # the body problem is nonconvex (circles): the rest are different local optima
+        rel = (f[:, 0] - f[:, 1]) / np.maximum(np.abs(f[:, 1]), 1e-9)
+        print(f"  the {len(f)} others are different local optima: fatrop cost lower in {np.mean(rel < 0):.0%}, "
+              f"relative cost difference median {np.median(rel):+.2%}, range [{rel.min():+.2%}, {rel.max():+.2%}]")
+    if args.record:
+        np.savez_compressed(args.record, **{k: np.asarray(v) for k, v in rec.items()}, horizon=g.horizon,
+                            n_obstacles=prob.n_obs, n_others=prob.n_oth, dt=float(build_world(cfgs[0]).dt))
+        print(f"recorded {len(rec['p'])} instances to {args.record}")
 
 
 if __name__ == "__main__":

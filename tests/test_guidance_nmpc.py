@@ -1,11 +1,16 @@
-"""NMPC guidance: constraints hold where the unconstrained optimum breaks them; warm start; fallback."""
+"""NMPC guidance: constraints, fatrop = IPOPT, warm start, budget and fallback chain, determinism, options."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from formctl.generators import paper_scenario
-from formctl.guidance.nmpc import BodyNmpc, NmpcGains, NmpcGuidance, points_along
-from formctl.kabsch import centroids
+from formctl.builder import PipelineSpec, build_pipeline
+from formctl.errors import ConfigError
+from formctl.generators import paper_scenario, random_scenario
+from formctl.guidance.nmpc import BodyNmpc, NmpcGains, NmpcGuidance, joint_rollout, points_along
+from formctl.guidance.virtual_structure import VirtualStructureGains, VirtualStructureGuidance
+from formctl.kabsch import centroids, kabsch_align
 from formctl.pipeline import Guidance, Pipeline
 from formctl.registry import resolve
 from formctl.simulator import simulate
@@ -14,43 +19,41 @@ from formctl.world import build_world
 H = NmpcGains().horizon
 REF = np.column_stack([0.3 * np.arange(1, H + 1), np.zeros(H)])  # runs at 1.5 m/s, through x = 2
 BOX = np.array([-10.0, 10.0, -10.0, 10.0])
+FAR = np.array([[1e3, 1e3, 0.0]])
+INSTANCES = Path(__file__).parent / "data" / "nmpc_instances.npz"
 
 
 def solve(prob, obs, box=BOX, ref=REF, others=None):
-    others = np.zeros((prob.n_oth, H, 2)) if others is None else others
-    p = prob.params(np.zeros(3), ref, obs, others, box, np.zeros(2), 2.65)
+    others = np.full((prob.n_oth, H, 2), 1e3) if others is None else others
+    p = prob.params(np.zeros(4), ref, obs, others, box, 2.65)
     sol = prob.solve(p)
     assert sol["success"], sol["status"]
-    return sol, prob.predict(np.zeros(3), sol["u"])
+    return sol, prob.predict(np.zeros(4), sol["u"])
 
 
 def test_registry_and_protocol():
     g = resolve("guidance", "nmpc")
     assert isinstance(g, NmpcGuidance) and isinstance(g, Guidance)
+    assert g.gains.solver == "fatrop"
 
 
-def test_obstacle_and_input_bounds_hold_where_the_unconstrained_optimum_violates_them():
-    g = NmpcGains()
-    free = BodyNmpc(g, 0, 0, 0.2)
-    sol_free, z_free = solve(free, np.zeros((0, 3)))
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_obstacle_and_speed_bounds_hold_where_the_unconstrained_optimum_violates_them(solver):
+    g = NmpcGains(solver=solver)
+    sol_free, z_free = solve(BodyNmpc(g, 1, 0, 0.2), FAR)
     obs = np.array([[2.0, 0.05, 1.0]])
-    assert (np.linalg.norm(z_free[1:, :2] - obs[0, :2], axis=1) < obs[0, 2]).any()  # straight through
-    prob = BodyNmpc(g, 1, 0, 0.2)
-    sol, z = solve(prob, obs)
-    assert np.linalg.norm(z[1:, :2] - obs[0, :2], axis=1).min() >= obs[0, 2] - 1e-6
-    assert sol["x"][2 * H :].max() < 1e-6  # obstacle slack unused
-    u = sol["u"]
-    assert u[:, 0].max() <= g.v_body + 1e-9 and u[:, 0].min() >= -g.v_reverse - 1e-9
-    assert np.abs(u[:, 1]).max() <= g.omega_body + 1e-9
-    assert np.isclose(sol_free["u"][:, 0].max(), g.v_body, atol=1e-6)  # the speed bound is active
+    assert (np.linalg.norm(z_free[1:] - obs[0, :2], axis=1) < obs[0, 2]).any()  # straight through
+    sol, z = solve(BodyNmpc(g, 1, 0, 0.2), obs)
+    assert np.linalg.norm(z[1:] - obs[0, :2], axis=1).min() >= obs[0, 2] - 1e-5
+    assert np.linalg.norm(sol["u"], axis=1).max() <= g.v_body + 1e-6
+    assert np.isclose(np.linalg.norm(sol_free["u"], axis=1).max(), g.v_body, atol=1e-4)  # the bound is active
 
 
 def test_workspace_constraint_holds():
     prob = BodyNmpc(NmpcGains(), 0, 0, 0.2)
     ref = np.column_stack([0.2 * np.arange(1, H + 1), 0.2 * np.arange(1, H + 1)])
-    box = np.array([-10.0, 10.0, -10.0, 0.5])
-    _, z = solve(prob, np.zeros((0, 3)), box=box, ref=ref)
-    assert z[:, 1].max() <= 0.5 + 1e-6
+    _, z = solve(prob, np.zeros((0, 3)), box=np.array([-10.0, 10.0, -10.0, 0.5]), ref=ref)
+    assert z[:, 1].max() <= 0.5 + 1e-5
     _, z_free = solve(prob, np.zeros((0, 3)), ref=ref)
     assert z_free[:, 1].max() > 1.0
 
@@ -59,17 +62,37 @@ def test_separation_is_kept_from_another_formations_plan():
     prob = BodyNmpc(NmpcGains(), 0, 1, 0.2)
     other = np.tile([[3.0, 0.0]], (H, 1))[None]  # parked on the reference line
     _, z = solve(prob, np.zeros((0, 3)), others=other)
-    assert np.linalg.norm(z[1:, :2] - [3.0, 0.0], axis=1).min() >= 2.65 - 1e-3
+    assert np.linalg.norm(z[1:] - [3.0, 0.0], axis=1).min() >= 2.65 - 1e-3
 
 
-def test_warm_start_reaches_the_cold_optimum():
+def test_fatrop_equals_ipopt_on_recorded_instances():
+    """Instances recorded from the closed loop on the paper preset by ``bench_nmpc.py --record``."""
+    data = np.load(INSTANCES)
+    n_obs, n_oth, dt = int(data["n_obstacles"]), int(data["n_others"]), float(data["dt"])
+    fat = BodyNmpc(NmpcGains(), n_obs, n_oth, dt)
+    ipo = BodyNmpc(NmpcGains(solver="ipopt"), n_obs, n_oth, dt)
+    assert len(data["p"]) >= 4
+    for p, u_rec in zip(data["p"], data["u_ipopt"]):
+        a, b = fat.solve(p), ipo.solve(p)
+        assert a["success"] and b["success"]
+        np.testing.assert_allclose(a["u"], b["u"], atol=5e-4)  # both at tol 1e-6 on the KKT conditions
+        np.testing.assert_allclose(b["u"], u_rec, atol=5e-4)
+
+
+def test_warm_start_reaches_the_cold_optimum_and_shift_keeps_the_dynamics():
     prob = BodyNmpc(NmpcGains(), 1, 0, 0.2)
     obs = np.array([[2.0, 0.6, 0.8]])
     cold, _ = solve(prob, obs)
-    p = prob.params(np.zeros(3), REF, obs, np.zeros((0, H, 2)), BOX, np.zeros(2), 2.65)
-    warm = prob.solve(p, cold["x"], cold["lam_x"], cold["lam_g"])
+    p = prob.params(np.zeros(4), REF, obs, np.zeros((0, H, 2)), BOX, 2.65)
+    warm = prob.solve(p, cold["x"], cold["lam_g"])
     assert warm["success"]
     np.testing.assert_allclose(warm["u"], cold["u"], atol=1e-4)
+    x = prob.shift(cold["x"]).reshape(-1)
+    assert x.shape == cold["x"].shape
+    pos = np.array([x[k * prob.stride : k * prob.stride + 2] for k in range(H + 1)])
+    u = np.array([x[k * prob.stride + 4 : k * prob.stride + 6] for k in range(H)])
+    np.testing.assert_allclose(pos[1:], pos[:-1] + 0.2 * u, atol=1e-6)  # gap-free guess
+    assert prob.shift_duals(cold["lam_g"]).shape == cold["lam_g"].shape
 
 
 def test_points_along_interpolates_and_clamps():
@@ -79,26 +102,73 @@ def test_points_along_interpolates_and_clamps():
     np.testing.assert_allclose(pts, [[[[1.0, 0.0], [2.0, 1.0], [2.0, 2.0]]]])
 
 
-def test_failed_solve_falls_back_to_shifted_plan_then_brakes():
+def test_joint_rollout_starts_with_the_virtual_structure_body_command():
     world = build_world(paper_scenario())
+    ref = VirtualStructureGains(max_body_speed=1.0)
+    vs = VirtualStructureGuidance(ref)
+    state = vs.reset(world, world.start)
+    fit = kabsch_align(world.start, world.formations)
+    v, _, _ = vs.body_command(fit, world.start, world, state)
+    pts, first = joint_rollout(fit.centroid, state.paths, state.arclength, state.progress, world, ref, H)
+    np.testing.assert_allclose(first, v, atol=1e-12)
+    np.testing.assert_allclose(pts[:, :, 0], fit.centroid + world.dt * v, atol=1e-12)
+    assert pts.shape == (1, 3, H, 2)
+
+
+def test_zero_budget_falls_back_to_the_shifted_plan_then_the_virtual_structure():
+    world = build_world(paper_scenario())
+    zero = NmpcGuidance(NmpcGains(step_budget=0.0))
+    # No plan yet: the virtual-structure command, exactly.
+    s0 = zero.reset(world, world.start)
+    u, s1 = zero.command(world.start, world, s0)
+    vs = VirtualStructureGuidance(VirtualStructureGains(max_body_speed=1.0))
+    u_vs, _ = vs.command(world.start, world, vs.reset(world, world.start))
+    np.testing.assert_allclose(u, u_vs, atol=1e-12)
+    assert s1.skipped == 3 and s1.fallbacks.tolist() == [0, 3] and not s1.solve_times
+    # With a plan: its shifted inputs, as long as it lasts; then the virtual structure again.
     good = NmpcGuidance()
-    state = good.reset(world, world.start)
-    _, state = good.command(world.start, world, state)
-    plan = state.plans.copy()
-    bad = NmpcGuidance(gains=NmpcGains(max_iter=0))
-    _, s1 = bad.command(world.start, world, state)
-    assert s1.failures == world.formations.n_formations
-    assert (s1.age == 1).all()
-    np.testing.assert_allclose(s1.heading, np.mod(state.heading + 0.2 * plan[0, :, 1, 1] + np.pi, 2 * np.pi) - np.pi)
-    # With no plan left the body brakes: robots on their slots get (almost) zero commands.
-    s1.age[:] = H
-    u, _ = bad.command(world.start, world, s1)
-    assert np.abs(u[..., 0]).max() < 1e-9
+    _, s = good.command(world.start, world, good.reset(world, world.start))
+    plan = s.plans.copy()
+    for k in range(1, H + 1):
+        u, s = zero.command(world.start, world, s)
+        assert np.abs(u[..., 0]).max() <= world.v_max and np.abs(u[..., 1]).max() <= world.omega_max
+        if k < H:
+            np.testing.assert_allclose(s.velocity, plan[:, :, k])
+    assert s.fallbacks.tolist() == [3 * (H - 1), 3]
+    # max_iter = 0 builds no solver and falls back the same way.
+    none = NmpcGuidance(NmpcGains(max_iter=0))
+    u0, _ = none.command(world.start, world, none.reset(world, world.start))
+    np.testing.assert_allclose(u0, u_vs, atol=1e-12)
+    assert not none._problems
+
+
+def test_determinism_with_seeds():
+    world = build_world(random_scenario(3))
+    spec = PipelineSpec(guidance="nmpc", filter="central", projection="safe-state", noise=True)
+    runs = [simulate(world, build_pipeline(spec), horizon=25, rng=[np.random.default_rng(7)]) for _ in range(2)]
+    np.testing.assert_array_equal(runs[0].poses, runs[1].poses)
+
+
+@pytest.mark.parametrize(
+    "opts, field",
+    [({"solver": "qpoases"}, "solver"), ({"horizon": 1}, "horizon"), ({"max_iter": -1}, "max_iter"),
+     ({"step_budget": -0.1}, "step_budget"), ({"q": float("nan")}, "q"), ({"v_body": 0.0}, "v_body"),
+     ({"max_neighbours": 2.5}, "max_neighbours"), ({"reference": 3}, "reference")],
+)
+def test_bad_options_raise_config_error_naming_the_field(opts, field):
+    with pytest.raises(ConfigError, match=rf"NmpcGains\.{field}\b"):
+        NmpcGains(**opts)
+
+
+def test_bad_gains_object_is_refused():
+    with pytest.raises(ConfigError, match="gains"):
+        NmpcGuidance(gains={"horizon": 10})
 
 
 def test_closed_loop_makes_progress_without_collisions():
     world = build_world(paper_scenario())
-    roll = simulate(world, Pipeline(guidance=NmpcGuidance()), horizon=40)
+    guidance = NmpcGuidance()
+    roll = simulate(world, Pipeline(guidance=guidance), horizon=40)
     c = centroids(roll.poses[0], world.formations)
     d0 = np.linalg.norm(c[0] - world.goals[0], axis=-1)
     d1 = np.linalg.norm(c[-1] - world.goals[0], axis=-1)
@@ -109,5 +179,19 @@ def test_closed_loop_makes_progress_without_collisions():
 @pytest.mark.slow
 def test_paper_preset_reaches_goals():
     world = build_world(paper_scenario())
+    roll = simulate(world, Pipeline(guidance=NmpcGuidance()), record=False)
+    assert roll.success[0] and roll.collisions[0] == 0
+
+
+@pytest.mark.slow
+def test_ring_of_eight_with_antipodal_goals_reaches_goals():
+    from formctl.scenario import FormationSpec, ObstacleSpec, ScenarioConfig
+
+    ang = 2 * np.pi * np.arange(8) / 8 + 0.3
+    forms = tuple(FormationSpec(start=(8 * np.cos(a), 8 * np.sin(a)), goal=(-8 * np.cos(a), -8 * np.sin(a)),
+                                shape=("triangle", "square", "x")[k % 3]) for k, a in enumerate(ang))
+    obs = tuple(ObstacleSpec(center=(3.6 * np.cos(a), 3.6 * np.sin(a)), radius=0.7)
+                for a in 0.3 + np.pi / 8 + 2 * np.pi * np.arange(6) / 6)
+    world = build_world(ScenarioConfig(formations=forms, obstacles=obs))
     roll = simulate(world, Pipeline(guidance=NmpcGuidance()), record=False)
     assert roll.success[0] and roll.collisions[0] == 0

@@ -187,6 +187,7 @@ class BodyNmpc:
     """
 
     NX = 4
+    SIDESTEP = 0.05  # m, see `initial_guess`
 
     def __init__(self, gains: NmpcGains, n_obstacles: int, n_others: int, dt: float, solver: str | None = None) -> None:
         g, h = gains, gains.horizon
@@ -284,6 +285,10 @@ class BodyNmpc:
         vel = np.diff(pts, axis=0) / self.dt
         sp = np.linalg.norm(vel, axis=1, keepdims=True)
         vel = vel * np.minimum(1.0, 0.99 * self.gains.v_body / np.maximum(sp, 1e-9))
+        # A small offset to the left of the direction of travel breaks the symmetry of a guess that
+        # runs straight through the centre of a circle (zero constraint gradient there).
+        d = ref[-1] - z0[:2]
+        pts[1:] += self.SIDESTEP * np.array([-d[1], d[0]]) / max(float(np.linalg.norm(d)), 1e-9)
         x = np.zeros(self.nx)
         prev = z0[2:]
         for k in range(h + 1):
@@ -330,7 +335,7 @@ class BodyNmpc:
         ok = ok and bool(np.isfinite(x).all())
         return {
             "u": x[self._u_index].reshape(self.h, 2), "x": x, "lam_g": np.asarray(sol["lam_g"]).ravel(),
-            "success": ok, "status": status, "iterations": int(stats.get("iter_count", -1)),
+            "success": ok, "status": status, "iterations": int(stats.get("iter_count", -1)), "cost": float(sol["f"]),
             "time": time.perf_counter() - t0,
         }
 
@@ -511,6 +516,10 @@ class NmpcGuidance:
                     w = state.warm[b][m] if self.warm_start else None
                     if w is not None and w["key"] == (n_obs, n_oth):
                         sol = prob.solve(p, prob.shift(w["x"]), prob.shift_duals(w["lam_g"]))
+                        if not sol["success"] and (g.step_budget is None or spent + sol["time"] < g.step_budget):
+                            spent += sol["time"]  # a failed warm start is retried once from the cold guess
+                            state.failures += 1
+                            sol = prob.solve(p)
                     else:
                         sol = prob.solve(p)
                     spent += sol["time"]
