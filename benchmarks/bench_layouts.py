@@ -1,7 +1,7 @@
 """Guidance laws on random scenarios and multi-formation layouts, filter central + safe-state projection.
 
 For every (family, law, condition): success %, mean time to goal, collisions per episode and the
-wall time per episode, all episodes run through `formctl.evaluation.evaluate` on the same
+wall and CPU (process) time per episode (CPU time is what to compare on a shared machine), all episodes run through `formctl.evaluation.evaluate` on the same
 scenarios and disturbance seeds. Families: ``random`` (`random_scenario(seed)`) and those of
 `benchmarks/layouts.py`. Run::
 
@@ -40,7 +40,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="append the rows to this JSON-lines file")
     args = ap.parse_args()
     print(f"{'family':<8} {'law':<8} {'cond':<9} {'ep':>3} {'success %':>9} {'ttg s':>6} {'coll/ep':>7} "
-          f"{'wall s/ep':>9}", flush=True)
+          f"{'wall s/ep':>9} {'cpu s/ep':>8}", flush=True)
     for fam in args.family.split(","):
         make = random_scenario if fam == "random" else LAYOUTS[fam]
         seeds = list(range(args.seed, args.seed + args.episodes))
@@ -49,18 +49,20 @@ def main() -> None:
             for cond in args.conditions.split(","):
                 pipe = build_pipeline(PipelineSpec(guidance=law, filter="central", projection="safe-state",
                                                    noise=cond == "disturbed"))
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 res = evaluate(cfgs, pipe, seeds, None, batch=args.batch, progress=False)
                 wall = (time.perf_counter() - t0) / len(seeds)
+                cpu = (time.process_time() - c0) / len(seeds)
                 eps = res["episodes"]
                 succ = 100 * np.mean([e["success"] for e in eps])
                 ttg = [e["time_to_goal"] for e in eps if e.get("time_to_goal") is not None]
                 coll = np.mean([e["collisions"] for e in eps])
                 row = {"family": fam, "law": law, "condition": cond, "episodes": len(eps), "success": succ,
                        "time_to_goal": float(np.mean(ttg)) if ttg else None, "collisions": float(coll),
-                       "wall_per_episode": wall, "failed_seeds": [e["seed"] for e in eps if not e["success"]]}
+                       "wall_per_episode": wall, "cpu_per_episode": cpu, "batch": args.batch,
+                       "failed_seeds": [e["seed"] for e in eps if not e["success"]]}
                 ttg_s = f"{row['time_to_goal']:6.1f}" if ttg else "     -"
-                print(f"{fam:<8} {law:<8} {cond:<9} {len(eps):3d} {succ:9.1f} {ttg_s} {coll:7.2f} {wall:9.2f}"
+                print(f"{fam:<8} {law:<8} {cond:<9} {len(eps):3d} {succ:9.1f} {ttg_s} {coll:7.2f} {wall:9.2f} {cpu:8.2f}"
                       + (f"  failed {row['failed_seeds']}" if row["failed_seeds"] else ""), flush=True)
                 if args.json:
                     with args.json.open("a") as fh:

@@ -5,8 +5,8 @@ paper preset and a few random scenarios. Every body problem the controller solve
 again on the identical parameter vector by: fatrop cold (the reference-following initial guess),
 IPOPT cold (same guess) and IPOPT warm (the controller's shifted primal and dual guess).
 Prints the median and 99th percentile solve time of each, failures, and the largest difference
-between the fatrop and IPOPT plans. ``--record FILE`` keeps some instances (parameters and
-both solutions) for the tests. Run it on one core::
+between the fatrop and IPOPT plans. ``--record FILE`` keeps some instances with constraints on which both agree
+(parameters and both solutions) for the tests. Run it on one core::
 
     OMP_NUM_THREADS=1 taskset -c 0 python benchmarks/bench_nmpc.py [--steps 150] [--random 2]
 """
@@ -36,53 +36,60 @@ def main() -> None:
 
     guidance = NmpcGuidance()
     times: dict[str, list[float]] = {k: [] for k in ("fatrop warm", "fatrop cold", "ipopt cold", "ipopt warm")}
+    cpu: dict[str, list[float]] = {k: [] for k in times}
     fails = dict.fromkeys(times, 0)
     diffs: list[float] = []
     costs: list[tuple[float, float]] = []
-    rec: dict[str, list] = {"p": [], "u_fatrop": [], "u_ipopt": []}
+    rec: list[tuple] = []
     cfgs = [paper_scenario()] + [random_scenario(s) for s in range(args.random)]
-    t0 = time.perf_counter()
-    for cfg in cfgs:
-        world = build_world(cfg)
-        prob = guidance.problem(world)
-        ref = guidance.problem(world, solver="ipopt")
-        solve = prob.solve
+    build = guidance.problem
+    wrapped: set[int] = set()
 
-        def timed(p, x0=None, lam_g=None, _solve=solve, _ref=ref):
-            used = _solve(p, x0, lam_g)
+    def problem(n_obs, n_oth, dt, solver=None):
+        prob = build(n_obs, n_oth, dt, solver)
+        if solver is None and id(prob) not in wrapped:
+            wrapped.add(id(prob))
+            prob.solve = timed(prob, prob.solve, build(n_obs, n_oth, dt, "ipopt"))
+        return prob
+
+    def timed(prob, solve, ref):
+        def run(p, x0=None, lam_g=None):
+            used = solve(p, x0, lam_g)
             runs = {"fatrop warm" if lam_g is not None else "fatrop cold": used}
             if lam_g is not None:
-                runs["fatrop cold"] = _solve(p)
-                runs["ipopt warm"] = _ref.solve(p, x0, lam_g)
-            runs["ipopt cold"] = _ref.solve(p)
+                runs["fatrop cold"] = solve(p)
+                runs["ipopt warm"] = ref.solve(p, x0, lam_g)
+            runs["ipopt cold"] = ref.solve(p)
             for k, r in runs.items():
                 times[k].append(r["time"])
+                cpu[k].append(r["cpu"])
                 fails[k] += not r["success"]
             a, b = runs["fatrop cold"], runs["ipopt cold"]
             if a["success"] and b["success"]:
                 diffs.append(float(np.abs(a["u"] - b["u"]).max()))
                 costs.append((a["cost"], b["cost"]))
-                if len(diffs) % 25 == 1:
-                    rec["p"].append(p)
-                    rec["u_fatrop"].append(a["u"])
-                    rec["u_ipopt"].append(b["u"])
+                if len(diffs) % 20 == 1 and prob.n_obs + prob.n_oth and diffs[-1] < 1e-3:
+                    rec.append((prob.n_obs, prob.n_oth, p, a["u"], b["u"]))
             return used
 
-        prob.solve = timed
-        try:
-            simulate(world, Pipeline(guidance=guidance), horizon=args.steps, record=False)
-        finally:
-            prob.solve = solve
+        return run
+
+    guidance.problem = problem
+    t0 = time.perf_counter()
+    for cfg in cfgs:
+        simulate(build_world(cfg), Pipeline(guidance=guidance), horizon=args.steps, record=False)
     wall = time.perf_counter() - t0
     g = guidance.gains
     print(f"NMPC body problem (multiple shooting, H = {g.horizon}, L <= {g.max_obstacles} obstacles, "
-          f"K <= {g.max_neighbours} neighbours): {len(cfgs)} scenarios x {args.steps} steps, "
+          f"K <= {g.max_neighbours} neighbours, tol {g.tol:g}): {len(cfgs)} scenarios x {args.steps} steps, "
           f"{len(times['ipopt cold'])} body problems ({wall:.0f} s)")
-    print(f"{'solver / start':<14} {'median ms':>10} {'p99 ms':>8} {'failed':>7} {'solves':>7}")
+    print(f"{'solver / start':<14} {'median ms':>10} {'p99 ms':>8} {'cpu median':>11} {'cpu p99':>8} {'failed':>7} "
+          f"{'solves':>7}")
     for k, v in times.items():
-        ms = np.asarray(v) * 1e3
+        ms, cms = np.asarray(v) * 1e3, np.asarray(cpu[k]) * 1e3
         if len(ms):
-            print(f"{k:<14} {np.median(ms):10.2f} {np.percentile(ms, 99):8.2f} {fails[k]:7d} {len(ms):7d}")
+            print(f"{k:<14} {np.median(ms):10.2f} {np.percentile(ms, 99):8.2f} {np.median(cms):11.2f} "
+                  f"{np.percentile(cms, 99):8.2f} {fails[k]:7d} {len(ms):7d}")
     fw, iw = np.asarray(times["fatrop warm"]), np.asarray(times["ipopt warm"])
     ic = np.asarray(times["ipopt cold"])
     print(f"ipopt warm / fatrop warm: median {np.median(iw) / np.median(fw):.2f}x, "
@@ -90,16 +97,18 @@ def main() -> None:
           f"{np.median(ic) / np.median(fw):.2f}x (aim: fatrop warm median <= 5 ms, p99 <= 15 ms)")
     d = np.asarray(diffs)
     print(f"fatrop vs IPOPT plans (both cold, both converged, {len(d)} problems): max |du| = {d.max():.2e} m/s, "
-          f"99th percentile {np.percentile(d, 99):.2e}; {np.mean(d <= 1e-4):.1%} agree to 1e-4 m/s")
-    f = np.asarray(costs)[d > 1e-4]
+          f"99th percentile {np.percentile(d, 99):.2e}; within 1e-3: {np.mean(d <= 1e-3):.1%}, "
+          f"within 1e-2 (the solver tolerance's reach): {np.mean(d <= 1e-2):.1%}")
+    f = np.asarray(costs)[d > 1e-2]
     if len(f):  # the body problem is nonconvex (circles): the rest are different local optima
         rel = (f[:, 0] - f[:, 1]) / np.maximum(np.abs(f[:, 1]), 1e-9)
-        print(f"  the {len(f)} others are different local optima: fatrop cost lower in {np.mean(rel < 0):.0%}, "
+        print(f"  the {len(f)} others are different local optima: fatrop's cost lower in {np.mean(rel < 0):.0%}, "
               f"relative cost difference median {np.median(rel):+.2%}, range [{rel.min():+.2%}, {rel.max():+.2%}]")
     if args.record:
-        np.savez_compressed(args.record, **{k: np.asarray(v) for k, v in rec.items()}, horizon=g.horizon,
-                            n_obstacles=prob.n_obs, n_others=prob.n_oth, dt=float(build_world(cfgs[0]).dt))
-        print(f"recorded {len(rec['p'])} instances to {args.record}")
+        arrays = {f"{k}{i}": v for i, r in enumerate(rec) for k, v in zip(("p", "u_fatrop", "u_ipopt"), r[2:])}
+        np.savez_compressed(args.record, sizes=np.array([r[:2] for r in rec]), horizon=g.horizon,
+                            dt=float(build_world(cfgs[0]).dt), **arrays)
+        print(f"recorded {len(rec)} instances to {args.record}")
 
 
 if __name__ == "__main__":

@@ -68,15 +68,18 @@ def test_separation_is_kept_from_another_formations_plan():
 def test_fatrop_equals_ipopt_on_recorded_instances():
     """Instances recorded from the closed loop on the paper preset by ``bench_nmpc.py --record``."""
     data = np.load(INSTANCES)
-    n_obs, n_oth, dt = int(data["n_obstacles"]), int(data["n_others"]), float(data["dt"])
-    fat = BodyNmpc(NmpcGains(), n_obs, n_oth, dt)
-    ipo = BodyNmpc(NmpcGains(solver="ipopt"), n_obs, n_oth, dt)
-    assert len(data["p"]) >= 4
-    for p, u_rec in zip(data["p"], data["u_ipopt"]):
-        a, b = fat.solve(p), ipo.solve(p)
+    dt = float(data["dt"])
+    assert len(data["sizes"]) >= 4
+    tight = NmpcGuidance(NmpcGains(tol=1e-6))
+    for i, (n_obs, n_oth) in enumerate(data["sizes"]):
+        fat = tight.problem(int(n_obs), int(n_oth), dt)
+        ipo = tight.problem(int(n_obs), int(n_oth), dt, "ipopt")
+        a, b = fat.solve(data[f"p{i}"]), ipo.solve(data[f"p{i}"])
         assert a["success"] and b["success"]
         np.testing.assert_allclose(a["u"], b["u"], atol=5e-4)  # both at tol 1e-6 on the KKT conditions
-        np.testing.assert_allclose(b["u"], u_rec, atol=5e-4)
+        # ... and the recorded plans (default tol 1e-4) are the same optimum
+        np.testing.assert_allclose(b["u"], data[f"u_ipopt{i}"], atol=1e-2)
+        np.testing.assert_allclose(a["u"], data[f"u_fatrop{i}"], atol=1e-2)
 
 
 def test_warm_start_reaches_the_cold_optimum_and_shift_keeps_the_dynamics():

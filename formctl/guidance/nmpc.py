@@ -66,9 +66,6 @@ __all__ = ["NmpcGains", "NmpcState", "NmpcGuidance", "BodyNmpc", "points_along",
 #: NLP solvers of the body problem.
 SOLVERS = ("fatrop", "ipopt")
 
-_FAR = 1e3  # where padding obstacles and formations sit, m
-
-
 @dataclass(frozen=True)
 class NmpcGains:
     """Parameters of the NMPC law.
@@ -88,8 +85,13 @@ class NmpcGains:
     slack_weight, obstacle_slack_weight : float
         Exact (L1 + L2) penalties of the separation and obstacle slacks.
     max_obstacles, max_neighbours : int
-        The body problem sees the nearest L obstacles and K other formations (padded far away
-        when there are fewer): its size does not grow with the layout.
+        The body problem sees at most L obstacles and K other formations: its size does not grow
+        with the layout.
+    reach : float
+        An obstacle (another formation) enters a body's problem when its inflated edge (its
+        predicted path at the separation distance) comes within ``reach`` m of the body's reference
+        or position over the horizon; the nearest ones first. A body with none solves the smaller
+        problem without them (one problem is built per size).
     solver : str
         ``"fatrop"`` (structure-exploiting) or ``"ipopt"`` (same NLP).
     max_iter : int
@@ -99,6 +101,9 @@ class NmpcGains:
         take the fallback. ``None``: no cap.
     tol : float
         Solver tolerance.
+    rollout_stride : int
+        The reference rollout evaluates the virtual-structure law every ``rollout_stride`` steps
+        and interpolates in between (cost), see `joint_rollout`.
     plan_margin : float
         Path planning clearance, m.
     reference : VirtualStructureGains
@@ -126,10 +131,12 @@ class NmpcGains:
     obstacle_slack_weight: float = 1000.0
     max_obstacles: int = 4
     max_neighbours: int = 4
+    reach: float = 1.0
     solver: str = "fatrop"
     max_iter: int = 60
     step_budget: float | None = None
-    tol: float = 1e-6
+    tol: float = 1e-4
+    rollout_stride: int = 2
     plan_margin: float = 0.35
     reference: VirtualStructureGains = VirtualStructureGains(max_body_speed=1.0)
     heading_gain: float = 0.5
@@ -144,12 +151,14 @@ class NmpcGains:
 
         if self.solver not in SOLVERS:
             raise bad("solver", f"expected one of {', '.join(SOLVERS)}")
-        for name in ("horizon", "max_iter", "max_obstacles", "max_neighbours"):
+        for name in ("horizon", "max_iter", "max_obstacles", "max_neighbours", "rollout_stride"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise bad(name, "expected an integer")
         if self.horizon < 2:
             raise bad("horizon", "must be >= 2")
+        if self.rollout_stride < 1:
+            raise bad("rollout_stride", "must be >= 1")
         if self.max_iter < 0 or self.max_obstacles < 0 or self.max_neighbours < 0:
             raise bad(next(n for n in ("max_iter", "max_obstacles", "max_neighbours") if getattr(self, n) < 0),
                       "must be >= 0")
@@ -157,7 +166,8 @@ class NmpcGains:
             raise bad("reference", "expected VirtualStructureGains")
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("solver", "reference", "horizon", "max_iter", "max_obstacles", "max_neighbours"):
+            if f.name in ("solver", "reference", "horizon", "max_iter", "max_obstacles", "max_neighbours",
+                          "rollout_stride"):
                 continue
             if v is None and f.name in ("step_budget", "track_gain"):
                 continue
@@ -318,9 +328,9 @@ class BodyNmpc:
         -------
         dict
             ``u (H, 2)`` body velocities, ``x``, ``lam_g``, ``success`` (bool), ``status``,
-            ``iterations``, ``time`` (s).
+            ``iterations``, ``cost``, ``time`` (wall, s) and ``cpu`` (process time, s).
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         x0 = self.initial_guess(p[: self.NX], p[self.NX : self.NX + 2 * self.h].reshape(self.h, 2)) if x0 is None else x0
         args = {"x0": x0, "p": p, "lbg": self.lbg, "ubg": self.ubg}
         if lam_g is not None:
@@ -336,7 +346,7 @@ class BodyNmpc:
         return {
             "u": x[self._u_index].reshape(self.h, 2), "x": x, "lam_g": np.asarray(sol["lam_g"]).ravel(),
             "success": ok, "status": status, "iterations": int(stats.get("iter_count", -1)), "cost": float(sol["f"]),
-            "time": time.perf_counter() - t0,
+            "time": time.perf_counter() - t0, "cpu": time.process_time() - c0,
         }
 
     def predict(self, z0: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -345,18 +355,20 @@ class BodyNmpc:
 
 
 def joint_rollout(centroid: np.ndarray, paths: np.ndarray, arclength: np.ndarray, progress: np.ndarray,
-                  world: World, gains: VirtualStructureGains, steps: int, slow: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  world: World, gains: VirtualStructureGains, steps: int, slow: np.ndarray | None = None,
+                  stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """All formations' bodies moved together by the virtual-structure body law for ``steps`` steps.
 
-    Returns the centroids ``(B, M, steps, 2)`` at steps 1..steps and the first velocity
-    ``(B, M, 2)`` (the virtual structure's body command, without its lag slowdown unless ``slow``
-    ``(B, M)`` divides the speed).
+    The law is evaluated every ``stride`` steps (Euler steps of ``stride * dt``) and the centroids
+    in between are interpolated linearly, so the first point is exactly one step of the first
+    velocity. Returns the centroids ``(B, M, steps, 2)`` at steps 1..steps and the first velocity
+    ``(B, M, 2)`` (the virtual structure's body command; its lag slowdown when ``slow`` ``(B, M)``,
+    the divisor of the speed, is given).
     """
     radii = inflated_radii(world, gains.guard_margin)
     c, prog = centroid, progress
-    out, first = [], None
-    for _ in range(steps):
+    knots, first = [centroid], None
+    for _ in range(-(-steps // stride)):
         target, prog, remaining = follow_paths(c, paths, arclength, prog, gains.carrot)
         speed = np.minimum(gains.cruise_speed, gains.goal_gain * remaining)
         if slow is not None:
@@ -369,9 +381,13 @@ def joint_rollout(centroid: np.ndarray, paths: np.ndarray, arclength: np.ndarray
         sp = np.linalg.norm(v, axis=-1, keepdims=True)
         v = v * np.minimum(1.0, gains.max_body_speed / np.maximum(sp, 1e-9))
         first = v if first is None else first
-        c = c + world.dt * v
-        out.append(c)
-    return np.stack(out, 2), first
+        c = c + stride * world.dt * v
+        knots.append(c)
+    knots_arr = np.stack(knots, 2)  # (B, M, n + 1, 2) at steps 0, stride, 2 stride, ...
+    k = np.arange(1, steps + 1)
+    j, frac = k // stride, (k % stride / stride)[:, None]
+    j1 = np.minimum(j + 1, knots_arr.shape[2] - 1)
+    return knots_arr[:, :, j] * (1 - frac) + knots_arr[:, :, j1] * frac, first
 
 
 @dataclass
@@ -437,17 +453,11 @@ class NmpcGuidance:
         if not isinstance(self.gains, NmpcGains):
             raise ConfigError(f"NmpcGuidance.gains: expected NmpcGains, got {type(self.gains).__name__}")
 
-    def sizes(self, world: World) -> tuple[int, int]:
-        """Obstacles L and other formations K the body problems of ``world`` see."""
-        return (min(world.obstacles.shape[1], self.gains.max_obstacles),
-                min(world.formations.n_formations - 1, self.gains.max_neighbours))
-
-    def problem(self, world: World, solver: str | None = None) -> BodyNmpc:
-        """The (cached) parametric NLP for ``world``'s obstacle and formation counts."""
-        n_obs, n_oth = self.sizes(world)
-        key = (n_obs, n_oth, float(world.dt), solver or self.gains.solver)
+    def problem(self, n_obs: int, n_oth: int, dt: float, solver: str | None = None) -> BodyNmpc:
+        """The (cached) parametric NLP with ``n_obs`` obstacles and ``n_oth`` other formations."""
+        key = (n_obs, n_oth, float(dt), solver or self.gains.solver)
         if key not in self._problems:
-            self._problems[key] = BodyNmpc(self.gains, n_obs, n_oth, float(world.dt), key[3])
+            self._problems[key] = BodyNmpc(self.gains, n_obs, n_oth, float(dt), key[3])
         return self._problems[key]
 
     def reset(self, world: World, poses: np.ndarray) -> NmpcState:
@@ -459,8 +469,6 @@ class NmpcGuidance:
         seg = np.linalg.norm(np.diff(paths, axis=-2), axis=-1)
         arc = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, -1)], -1)
         b, m = fit.angle.shape
-        if g.max_iter > 0:
-            self.problem(world)
         return NmpcState(
             paths=paths, arclength=arc, progress=np.zeros((b, m)), orientation=fit.angle.copy(),
             plans=np.zeros((b, m, g.horizon, 2)), predicted=np.repeat(fit.centroid[:, :, None], g.horizon + 1, 2),
@@ -477,7 +485,8 @@ class NmpcGuidance:
         b_n, m_n = c.shape[:2]
         lag = np.sqrt(((poses[..., :2] - fit.slots) ** 2).sum(-1))
         slow = 1.0 + g.reference.lag_slowdown * (lag[:, :, None] * world.formations.onehot).max(1)
-        ref, vs_velocity = joint_rollout(c, state.paths, state.arclength, state.progress, world, g.reference, h, slow)
+        ref, vs_velocity = joint_rollout(c, state.paths, state.arclength, state.progress, world, g.reference, h, slow,
+                                         g.rollout_stride)
         _, progress, _ = follow_paths(c, state.paths, state.arclength, state.progress, g.reference.carrot)
         # Everyone's prediction at steps 1..H: the previous plans shifted one step; the joint
         # rollout for a formation without a live plan. Overwritten as this step's plans come in.
@@ -491,8 +500,7 @@ class NmpcGuidance:
         near = dist < world.d_group + g.park_clearance
         parked = ((np.linalg.norm(c - world.goals, axis=-1) < 0.5 * world.goal_radius)
                   & (np.linalg.norm(state.velocity, axis=-1) < 1e-2) & ~near.any(-1))
-        n_obs, n_oth = self.sizes(world)
-        prob = self.problem(world) if g.max_iter > 0 else None
+        obs_gap = self._obstacle_gaps(world, c, ref, inflate)  # (B, M, L)
         body = np.zeros((b_n, m_n, 2))
         new_plans, new_pred, age = state.plans.copy(), state.predicted.copy(), state.age + 1
         d_sep = world.d_group + g.group_margin
@@ -507,10 +515,12 @@ class NmpcGuidance:
                     continue
                 budget_left = g.step_budget is None or spent < g.step_budget
                 sol = None
-                if prob is not None and budget_left:
+                if g.max_iter > 0 and budget_left:
                     z0 = np.concatenate([c[b, m], state.velocity[b, m]])
-                    o = self._nearest_obstacles(obs_b, c[b, m], inflate[m, 0], n_obs)
-                    others = self._nearest_others(pred[b], c[b], m, n_oth)
+                    o = self._relevant_obstacles(obs_b, obs_gap[b, m], inflate[m, 0], g.reach, g.max_obstacles)
+                    others = self._relevant_others(pred[b], c[b], ref[b, m], m, d_sep + g.reach, g.max_neighbours)
+                    n_obs, n_oth = len(o), len(others)
+                    prob = self.problem(n_obs, n_oth, world.dt)
                     box = np.array([xmin + rho[m], xmax - rho[m], ymin + rho[m], ymax - rho[m]])
                     p = prob.params(z0, ref[b, m], o, others, box, d_sep)
                     w = state.warm[b][m] if self.warm_start else None
@@ -556,26 +566,28 @@ class NmpcGuidance:
         return u, nxt
 
     @staticmethod
-    def _nearest_obstacles(obs: np.ndarray, c: np.ndarray, inflate: float, n: int) -> np.ndarray:
-        """The ``n`` obstacles ``(n, 3)`` with the nearest inflated edge, radius inflated (padded far away)."""
-        out = np.tile([_FAR, _FAR, 0.0], (n, 1))
-        if n == 0 or len(obs) == 0:
-            return out
-        gap = np.linalg.norm(obs[:, :2] - c, axis=1) - obs[:, 2]
-        idx = np.argsort(gap, kind="stable")[:n]
-        out[: len(idx)] = np.column_stack([obs[idx, :2], obs[idx, 2] + inflate])
-        return out
+    def _obstacle_gaps(world: World, c: np.ndarray, ref: np.ndarray, inflate: np.ndarray) -> np.ndarray:
+        """Closest approach of each body's position and reference to each inflated obstacle edge, ``(B, M, L)`` m."""
+        pts = np.concatenate([c[:, :, None], ref], 2)  # (B, M, H+1, 2)
+        obs = world.obstacles  # (B, L, 3)
+        d = np.linalg.norm(pts[:, :, :, None] - obs[:, None, None, :, :2], axis=-1).min(2)  # (B, M, L)
+        return d - obs[:, None, :, 2] - inflate[None, :, :]
 
     @staticmethod
-    def _nearest_others(pred: np.ndarray, c: np.ndarray, m: int, n: int) -> np.ndarray:
-        """Predicted paths ``(n, H, 2)`` of the ``n`` formations nearest to ``m`` (padded far away)."""
-        h = pred.shape[1]
-        out = np.full((n, h, 2), _FAR)
-        if n == 0:
-            return out
-        d = np.linalg.norm(c - c[m], axis=1)
+    def _relevant_obstacles(obs: np.ndarray, gap: np.ndarray, inflate: float, reach: float, n: int) -> np.ndarray:
+        """The (at most ``n``) obstacles ``(k, 3)`` within ``reach`` of the body, nearest first, radius inflated."""
+        idx = np.argsort(gap, kind="stable")[:n]
+        idx = idx[gap[idx] < reach]
+        return np.column_stack([obs[idx, :2], obs[idx, 2] + inflate])
+
+    @staticmethod
+    def _relevant_others(pred: np.ndarray, c: np.ndarray, ref: np.ndarray, m: int, reach: float, n: int) -> np.ndarray:
+        """Predicted paths ``(k, H, 2)`` of the (at most ``n``) formations that come within ``reach`` of body ``m``.
+
+        Closeness: of their predicted path to ``m``'s reference, step by step, or of the centroids now.
+        """
+        d = np.minimum(np.linalg.norm(pred - ref[None], axis=-1).min(1), np.linalg.norm(c - c[m], axis=1))
         d[m] = np.inf
         idx = np.argsort(d, kind="stable")[:n]
-        idx = idx[np.isfinite(d[idx])]
-        out[: len(idx)] = pred[idx]
-        return out
+        idx = idx[d[idx] < reach]
+        return pred[idx]
