@@ -8,14 +8,16 @@ formation ``m`` (in priority order), the problem
     min  sum_k q_k |p_{k+1} - ref_k|^2 + r_v |v_k|^2 + r_d |v_k - v_{k-1}|^2 + penalties(s)
     s.t. x_{k+1} = [p_k + dt v_k, v_k]                    (state x = [p, last input])
          |v_k|^2 <= v_body^2                               (speed bound)
-         |p_{k+1} - o_l|^2 >= (r_l + rho_m + d_safe + margin)^2 - so_{k,l}   (nearest L obstacles)
-         |p_{k+1} - q_{n,k+1}|^2 >= (d_group + group_margin)^2 - s_{k,n}   (nearest K formations)
+         |p_{k+1} - o_l|^2 >= (r_l + rho_m + d_safe + margin)^2 - so_{k,l}   (obstacles within reach)
+         |p_{k+1} - q_{n,k+1}|^2 >= (d_group + group_margin)^2 - s_{k,n}   (formations within reach)
          workspace shrunk by the formation radius, so, s >= 0
 
 is solved in **multiple shooting** form: states and inputs of every stage are decision variables,
 ordered stage by stage, and every constraint touches one stage only, so the KKT matrix is banded
 and fatrop's Riccati-based interior point (`structure_detection="auto"`) exploits it. IPOPT on the
-very same NLP stays selectable (``NmpcGains(solver="ipopt")``).
+very same NLP stays selectable (``NmpcGains(solver="ipopt")``). Only the obstacles and formations
+that come within ``reach`` of the body over the horizon enter its problem (at most L and K, nearest
+first); one problem is built per size and cached.
 
 Coordination (sequential distributed MPC): the reference ``ref`` of every body is a *joint*
 rollout, over the horizon, of the virtual structure's body law for all formations together (path
@@ -26,11 +28,13 @@ keeps separation from the others' predicted centroid paths: the plans solved ear
 step, the previous plans (shifted one step) of the later ones, and the joint rollout for a
 formation without a plan. See ``docs/guidance.md`` for the scheme and its limits.
 
+Warm start: the shifted previous primal and dual solution (fatrop: a smaller initial barrier).
 Compute budget: every solve is capped at ``max_iter`` iterations, and the whole step at
-``step_budget`` seconds of solver time; a body whose solve fails, is unconverged, or is not
-attempted because the budget is spent falls back to the remaining shifted previous plan, and when
-none is left, to the virtual-structure body command. The CBF-QP filter certifies whatever
-comes out.
+``step_budget`` seconds of solver time (off by default: a wall-clock cap makes results depend on
+the machine's load); a failed warm solve is retried once from the cold guess while the budget
+lasts. A body whose solve fails, is unconverged, or is not attempted because the budget is spent
+falls back to the remaining shifted previous plan, and when none is left, to the
+virtual-structure body command. The CBF-QP filter certifies whatever comes out.
 """
 
 from __future__ import annotations
@@ -117,6 +121,13 @@ class NmpcGains:
     park_clearance : float
         A body within half the goal radius of its goal, at rest, with no other formation within
         ``d_group + park_clearance`` (m), is not re-solved (it stays parked).
+    stall_speed, stall_steps, unstick_steps, unstick_speed, unstick_zone, yield_retreat : float or int
+        Deadlock rule: a body slower than ``stall_speed`` (m/s) for ``stall_steps`` steps, away from
+        its goal and within ``d_group + unstick_zone`` (m) of another formation, orbits that
+        formation for ``unstick_steps`` steps: its reference gains a tangential velocity of
+        ``unstick_speed`` (m/s) in the rotation sense that moves both toward their goals; a body
+        that stalls again takes the other sense; at the third stall the lower-priority one backs
+        off ``yield_retreat`` (m) along its path (see `NmpcGuidance._deadlock_rule`).
     """
 
     horizon: int = 15
@@ -144,6 +155,12 @@ class NmpcGains:
     lookahead: float = 0.2
     track_gain: float | None = None
     park_clearance: float = 1.0
+    stall_speed: float = 0.05
+    stall_steps: int = 10
+    unstick_steps: int = 25
+    unstick_speed: float = 0.8
+    unstick_zone: float = 1.0
+    yield_retreat: float = 3.0
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ConfigError:
@@ -151,7 +168,9 @@ class NmpcGains:
 
         if self.solver not in SOLVERS:
             raise bad("solver", f"expected one of {', '.join(SOLVERS)}")
-        for name in ("horizon", "max_iter", "max_obstacles", "max_neighbours", "rollout_stride"):
+        ints = ("horizon", "max_iter", "max_obstacles", "max_neighbours", "rollout_stride", "stall_steps",
+                "unstick_steps")
+        for name in ints:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise bad(name, "expected an integer")
@@ -159,15 +178,14 @@ class NmpcGains:
             raise bad("horizon", "must be >= 2")
         if self.rollout_stride < 1:
             raise bad("rollout_stride", "must be >= 1")
-        if self.max_iter < 0 or self.max_obstacles < 0 or self.max_neighbours < 0:
-            raise bad(next(n for n in ("max_iter", "max_obstacles", "max_neighbours") if getattr(self, n) < 0),
-                      "must be >= 0")
+        for name in ints[1:]:
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
         if not isinstance(self.reference, VirtualStructureGains):
             raise bad("reference", "expected VirtualStructureGains")
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("solver", "reference", "horizon", "max_iter", "max_obstacles", "max_neighbours",
-                          "rollout_stride"):
+            if f.name in ("solver", "reference") or f.name in ints:
                 continue
             if v is None and f.name in ("step_budget", "track_gain"):
                 continue
@@ -356,14 +374,17 @@ class BodyNmpc:
 
 def joint_rollout(centroid: np.ndarray, paths: np.ndarray, arclength: np.ndarray, progress: np.ndarray,
                   world: World, gains: VirtualStructureGains, steps: int, slow: np.ndarray | None = None,
-                  stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                  stride: int = 1, extra: np.ndarray | None = None, goto: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """All formations' bodies moved together by the virtual-structure body law for ``steps`` steps.
 
     The law is evaluated every ``stride`` steps (Euler steps of ``stride * dt``) and the centroids
     in between are interpolated linearly, so the first point is exactly one step of the first
     velocity. Returns the centroids ``(B, M, steps, 2)`` at steps 1..steps and the first velocity
     ``(B, M, 2)`` (the virtual structure's body command; its lag slowdown when ``slow`` ``(B, M)``,
-    the divisor of the speed, is given).
+    the divisor of the speed, is given). ``extra`` ``(B, M, 2)`` is added to the law's velocity
+    before the guards (the deadlock rule's orbit); where ``goto`` ``(B, M, 2)`` is finite, the
+    body heads for that point at the cruise speed instead of its carrot (the rule's back-off).
     """
     radii = inflated_radii(world, gains.guard_margin)
     c, prog = centroid, progress
@@ -371,11 +392,18 @@ def joint_rollout(centroid: np.ndarray, paths: np.ndarray, arclength: np.ndarray
     for _ in range(-(-steps // stride)):
         target, prog, remaining = follow_paths(c, paths, arclength, prog, gains.carrot)
         speed = np.minimum(gains.cruise_speed, gains.goal_gain * remaining)
+        if goto is not None:
+            back = np.isfinite(goto[..., 0])
+            target = np.where(back[..., None], goto, target)
+            speed = np.where(back, np.minimum(gains.cruise_speed, gains.goal_gain * np.linalg.norm(goto - c, axis=-1)),
+                             speed)
         if slow is not None:
             speed = speed / slow
         to = target - c
         v = to / np.maximum(np.linalg.norm(to, axis=-1, keepdims=True), 1e-9) * speed[..., None]
         v = v + group_push(c, world, gains)
+        if extra is not None:
+            v = v + extra
         v = group_guard(c, v, world, gains.group_margin, gains.guard)
         v = obstacle_guard(c, v, world, radii, gains.guard)
         sp = np.linalg.norm(v, axis=-1, keepdims=True)
@@ -416,6 +444,12 @@ class NmpcState:
         Bodies not solved because the step budget was spent (or ``max_iter = 0``).
     fallbacks : ndarray of int, shape (2,)
         Steps served by the shifted plan and by the virtual-structure command.
+    stall : ndarray of int, shape (B, M)
+        Consecutive stalled steps (deadlock rule).
+    orbit : ndarray, shape (B, M, 8)
+        Deadlock rule: steps left, the orbit velocity (m/s) added to the reference, the sense of the
+        last orbit (+-1), the tries so far (both 0 once the body moves again), the point it backs
+        off to (m; NaN when not yielding) and the formation it yields to.
     """
 
     paths: np.ndarray
@@ -431,6 +465,8 @@ class NmpcState:
     failures: int = 0
     skipped: int = 0
     fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))
+    stall: np.ndarray | None = None
+    orbit: np.ndarray | None = None
 
 
 @dataclass
@@ -473,7 +509,7 @@ class NmpcGuidance:
             paths=paths, arclength=arc, progress=np.zeros((b, m)), orientation=fit.angle.copy(),
             plans=np.zeros((b, m, g.horizon, 2)), predicted=np.repeat(fit.centroid[:, :, None], g.horizon + 1, 2),
             warm=[[None] * m for _ in range(b)], age=np.full((b, m), g.horizon, dtype=np.int64),
-            velocity=np.zeros((b, m, 2)),
+            velocity=np.zeros((b, m, 2)), stall=np.zeros((b, m), dtype=np.int64), orbit=self._no_rule(b, m),
         )
 
     def command(self, poses: np.ndarray, world: World, state: NmpcState) -> tuple[np.ndarray, NmpcState]:
@@ -485,8 +521,11 @@ class NmpcGuidance:
         b_n, m_n = c.shape[:2]
         lag = np.sqrt(((poses[..., :2] - fit.slots) ** 2).sum(-1))
         slow = 1.0 + g.reference.lag_slowdown * (lag[:, :, None] * world.formations.onehot).max(1)
+        stall, orbit = self._deadlock_rule(c, world, state)
+        extra = orbit[..., 1:3] if (orbit[..., 0] > 0).any() else None
+        goto = orbit[..., 5:7] if np.isfinite(orbit[..., 5]).any() else None
         ref, vs_velocity = joint_rollout(c, state.paths, state.arclength, state.progress, world, g.reference, h, slow,
-                                         g.rollout_stride)
+                                         g.rollout_stride, extra, goto)
         _, progress, _ = follow_paths(c, state.paths, state.arclength, state.progress, g.reference.carrot)
         # Everyone's prediction at steps 1..H: the previous plans shifted one step; the joint
         # rollout for a formation without a live plan. Overwritten as this step's plans come in.
@@ -562,8 +601,77 @@ class NmpcGuidance:
             paths=state.paths, arclength=state.arclength, progress=progress, orientation=state.orientation,
             plans=new_plans, predicted=new_pred, warm=state.warm, age=age, velocity=body,
             solve_times=state.solve_times, failures=state.failures, skipped=state.skipped, fallbacks=state.fallbacks,
+            stall=stall, orbit=orbit,
         )
         return u, nxt
+
+    def _deadlock_rule(self, c: np.ndarray, world: World, state: NmpcState) -> tuple[np.ndarray, np.ndarray]:
+        """Update the stall counters and the deadlock rule in force, ``(B, M)`` and ``(B, M, 8)``.
+
+        A body stalled near another formation first orbits it: tangential velocity
+        ``unstick_speed`` about the nearest formation, in the sense ``s`` that moves both toward
+        their goals (``s = sign(t . (g_m - g_n))``, ``t`` the tangent, ``g`` the unit directions
+        to their carrots), the same sense for both members of the pair; if it stalls again, the
+        other sense; after that the lower-priority body (higher index) of the pair backs off
+        ``yield_retreat`` along its own path (known free) while the other keeps its course, and
+        keeps backing off while that one is near and not yet at its goal.
+        """
+        g = self.gains
+        b_n, m_n = c.shape[:2]
+        stall = np.zeros((b_n, m_n), dtype=np.int64) if state.stall is None else state.stall
+        orbit = self._no_rule(b_n, m_n) if state.orbit is None else state.orbit.copy()
+        rows = np.arange(b_n)[:, None]
+        # A yielding body keeps backing off while the one it yields to is near and on its way.
+        yielding = np.isfinite(orbit[..., 5])
+        if yielding.any():
+            other = np.where(yielding, orbit[..., 7], 0).astype(np.int64)
+            gap = np.linalg.norm(c - c[rows, other], axis=-1)
+            busy = np.linalg.norm(c[rows, other] - world.goals[rows, other], axis=-1) > world.goal_radius
+            hold = yielding & busy & (gap < world.d_group + g.unstick_zone + 0.5)
+            orbit[..., 0] = np.where(hold, np.maximum(orbit[..., 0], 2), orbit[..., 0])
+        orbit[..., 0] = np.maximum(orbit[..., 0] - 1, 0)
+        idle = orbit[..., 0] == 0
+        orbit[idle, 1:3] = 0.0
+        orbit[idle, 5:7] = np.nan
+        speed = np.linalg.norm(state.velocity, axis=-1)
+        orbit[(speed > 4 * g.stall_speed) & idle, 3:5] = 0.0
+        if m_n < 2:
+            return stall, orbit
+        dist = np.linalg.norm(c[:, :, None] - c[:, None], axis=-1) + np.where(np.eye(m_n, dtype=bool), np.inf, 0.0)
+        nearest = dist.argmin(-1)
+        near = dist.min(-1) < world.d_group + g.unstick_zone
+        away = np.linalg.norm(c - world.goals, axis=-1) > world.goal_radius
+        stall = np.where((speed < g.stall_speed) & near & away & idle, stall + 1, 0)
+        start = stall >= max(g.stall_steps, 1)
+        if not start.any():
+            return stall, orbit
+        target, _, _ = follow_paths(c, state.paths, state.arclength, state.progress, g.reference.carrot)
+        to = target - c
+        gdir = to / np.maximum(np.linalg.norm(to, axis=-1, keepdims=True), 1e-9)
+        u = c - c[rows, nearest]
+        u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-9)
+        tangent = np.stack([-u[..., 1], u[..., 0]], -1)
+        sense = np.where((tangent * (gdir - gdir[rows, nearest])).sum(-1) >= 0, 1.0, -1.0)
+        sense = np.where(orbit[..., 3] != 0, -orbit[..., 3], sense)  # the last orbit did not help
+        tries = orbit[..., 4] + start
+        spin = start & (tries <= 2)
+        back = start & (tries > 2) & (np.arange(m_n)[None] > nearest)  # the lower priority yields
+        orbit[start, 0] = g.unstick_steps
+        orbit[start, 4] = tries[start]
+        orbit[spin, 1:3] = (g.unstick_speed * sense[..., None] * tangent)[spin]
+        orbit[spin, 3] = sense[spin]
+        if back.any():
+            s_back = np.maximum(state.progress - g.yield_retreat, 0.0)[..., None]
+            orbit[back, 5:7] = points_along(state.paths, state.arclength, s_back)[:, :, 0][back]
+            orbit[back, 7] = nearest[back]
+        return np.where(start, 0, stall), orbit
+
+    @staticmethod
+    def _no_rule(b: int, m: int) -> np.ndarray:
+        """The deadlock rule's state with nothing in force, ``(B, M, 8)``."""
+        out = np.zeros((b, m, 8))
+        out[..., 5:7] = np.nan
+        return out
 
     @staticmethod
     def _obstacle_gaps(world: World, c: np.ndarray, ref: np.ndarray, inflate: np.ndarray) -> np.ndarray:
