@@ -101,9 +101,10 @@ def main() -> None:
           f"within 1e-2 (the solver tolerance's reach): {np.mean(d <= 1e-2):.1%}")
     f = np.asarray(costs)[d > 1e-2]
     if len(f):  # the body problem is nonconvex (circles): the rest are different local optima
-        rel = (f[:, 0] - f[:, 1]) / np.maximum(np.abs(f[:, 1]), 1e-9)
+        rel = (f[:, 0] - f[:, 1]) / np.maximum(np.abs(f[:, 1]), 1.0)  # costs near 0 are not scaled up
         print(f"  the {len(f)} others are different local optima: fatrop's cost lower in {np.mean(rel < 0):.0%}, "
-              f"relative cost difference median {np.median(rel):+.2%}, range [{rel.min():+.2%}, {rel.max():+.2%}]")
+              f"cost difference / max(|IPOPT cost|, 1): median {np.median(rel):+.2%}, "
+              f"range [{rel.min():+.2%}, {rel.max():+.2%}]")
     if args.record:
         arrays = {f"{k}{i}": v for i, r in enumerate(rec) for k, v in zip(("p", "u_fatrop", "u_ipopt"), r[2:])}
         np.savez_compressed(args.record, sizes=np.array([r[:2] for r in rec]), horizon=g.horizon,

@@ -198,3 +198,36 @@ def test_ring_of_eight_with_antipodal_goals_reaches_goals():
     world = build_world(ScenarioConfig(formations=forms, obstacles=obs))
     roll = simulate(world, Pipeline(guidance=NmpcGuidance()), record=False)
     assert roll.success[0] and roll.collisions[0] == 0
+
+
+def test_deadlock_rule_orbits_in_a_shared_sense_then_the_lower_priority_backs_off():
+    from formctl.scenario import FormationSpec, ScenarioConfig
+
+    # Head on: 0 goes right, 1 goes left, both at rest 2.7 m apart on the line y = 0.
+    cfg = ScenarioConfig(formations=(FormationSpec(start=(-6.0, 0.0), goal=(6.0, 0.0), shape="square"),
+                                     FormationSpec(start=(6.0, 0.0), goal=(-6.0, 0.0), shape="square")))
+    world = build_world(cfg)
+    guidance = NmpcGuidance()
+    state = guidance.reset(world, world.start)
+    c = np.array([[[-1.35, 0.1], [1.35, -0.1]]])
+    g = guidance.gains
+    state.progress[:] = 4.65
+    state.stall[:] = g.stall_steps - 1
+    stall, orbit = guidance._deadlock_rule(c, world, state)
+    assert (orbit[0, :, 0] == g.unstick_steps).all() and (stall == 0).all()
+    v = orbit[0, :, 1:3]
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), g.unstick_speed)
+    u = (c[0, 0] - c[0, 1]) / np.linalg.norm(c[0, 0] - c[0, 1])
+    assert abs(v[0] @ u) < 1e-9 and np.allclose(v[0], -v[1])  # tangential, one rotation sense for the pair
+    # Stalled again, twice: the other sense, then formation 1 (lower priority) backs off along its path.
+    state.orbit = orbit
+    for tries in (2, 3):
+        state.orbit[..., 0] = 0
+        state.stall[:] = g.stall_steps - 1
+        stall, nxt = guidance._deadlock_rule(c, world, state)
+        assert (nxt[0, :, 4] == tries).all()
+        if tries == 2:
+            np.testing.assert_allclose(nxt[0, :, 1:3], -v)
+        state.orbit = nxt
+    assert np.isnan(nxt[0, 0, 5]) and np.isfinite(nxt[0, 1, 5])
+    assert nxt[0, 1, 5] > c[0, 1, 0] and nxt[0, 1, 7] == 0  # back toward its start, yielding to 0
