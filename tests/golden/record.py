@@ -4,7 +4,9 @@ Recorded once, before the control step was consolidated into `Pipeline.step`, wi
 
     .venv/bin/python tests/golden/record.py
 
-Re-record only when a change of numbers is intended, and say so in the commit. Every case runs
+Re-record only when a change of numbers is intended, and say so in the commit. Re-recorded so
+far: the ``nmpc-central-safe`` case, once, after the NMPC law was rewritten (multiple shooting for
+fatrop, joint virtual-structure reference); every other case is still the original recording. Every case runs
 the public entry points (`simulate`, `FormationVecEnv`, `pipeline_step_jacobians`), so the same
 function produces the arrays before and after a refactor.
 """
