@@ -75,11 +75,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         if main_thread:
             signal.signal(signal.SIGINT, previous)
     args = parser.parse_args(argv)
+    interrupted: list[int] = []
+
+    def on_interrupt(signum: int, frame: object) -> None:  # remembered, then raised as usual
+        interrupted.append(signum)
+        raise KeyboardInterrupt
+
+    if main_thread:
+        signal.signal(signal.SIGINT, on_interrupt)
     try:
         from formctl.commands.common import check_common_args
 
         check_common_args(args)
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        if interrupted:  # a library swallowed the KeyboardInterrupt (numba's compiler can): still report it
+            print("formctl: interrupted; finished results are saved, run again to resume", file=sys.stderr)
+            return 130
+        return code
     except (ConfigError, CheckpointError, SolverNotFoundError, FileNotFoundError) as exc:
         print(f"formctl: error: {one_line(exc)}", file=sys.stderr)
         return 2
@@ -92,6 +104,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FormctlError as exc:
         print(f"formctl: error: {one_line(exc)}", file=sys.stderr)
         return 1
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _interrupted_while_loading(signum: int, frame: object) -> None:
