@@ -51,11 +51,15 @@ class Cell:
         A module-level function (pickled by reference).
     kwargs : dict
         Its keyword arguments (plain, picklable values).
+    cost : float
+        Relative expected run time; the pool starts costly cells first, so that one long cell
+        does not run alone at the end (results do not depend on it).
     """
 
     key: str
     func: Callable[..., Any]
     kwargs: Mapping[str, Any] = field(default_factory=dict)
+    cost: float = 1.0
 
 
 @dataclass
@@ -259,7 +263,8 @@ def _run_local(cells: Sequence[Cell], workers: int, bar: _Progress, log, results
         return
     ctx = multiprocessing.get_context("spawn")
     with _thread_env(), cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_single_thread) as pool:
-        futures = {pool.submit(_call, c.func, c.kwargs): c.key for c in cells}
+        ordered = sorted(cells, key=lambda c: -c.cost)  # longest first: a shorter tail on the last worker
+        futures = {pool.submit(_call, c.func, c.kwargs): c.key for c in ordered}
         pending = set(futures)
         try:
             while pending:

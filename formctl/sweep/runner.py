@@ -42,6 +42,20 @@ class SweepCell:
     cell: Cell
 
 
+#: Rough relative cost of a stage per robot-step (measured orders of magnitude on one core).
+_GUIDANCE_COST = {"paper": 1.0, "virtual": 1.5, "nmpc": 30.0}
+
+
+def cell_cost(pipeline: Any, spec: SweepSpec) -> float:
+    """A rough relative run time of one cell, for scheduling only: episodes x horizon x stage costs."""
+    cost = float(spec.episodes * (spec.horizon or 640)) * _GUIDANCE_COST.get(pipeline.guidance, 1.0)
+    if pipeline.filter != "none":
+        cost *= 4.0
+    if pipeline.controller is not None:
+        cost *= 3.0
+    return cost
+
+
 def sweep_cells(spec: SweepSpec, out: Path, *, overwrite: bool = False) -> list[SweepCell]:
     """The cells of ``spec`` with their folders below ``out / "cells"``.
 
@@ -63,7 +77,8 @@ def sweep_cells(spec: SweepSpec, out: Path, *, overwrite: bool = False) -> list[
                     kwargs = {"folder": str(out / "cells" / key), "spec": pspec, "scenario": source,
                               "episodes": spec.episodes, "seed": int(s), "horizon": spec.horizon,
                               "batch": spec.batch, "overwrite": overwrite}
-                    cells.append(SweepCell(key, point.name, label, cond, int(s), Cell(key, evaluate_cell, kwargs)))
+                    cells.append(SweepCell(key, point.name, label, cond, int(s),
+                                           Cell(key, evaluate_cell, kwargs, cost=cell_cost(point.spec, spec))))
     return cells
 
 
