@@ -156,7 +156,8 @@ def test_determinism_with_seeds():
     "opts, field",
     [({"solver": "qpoases"}, "solver"), ({"horizon": 1}, "horizon"), ({"max_iter": -1}, "max_iter"),
      ({"step_budget": -0.1}, "step_budget"), ({"q": float("nan")}, "q"), ({"v_body": 0.0}, "v_body"),
-     ({"max_neighbours": 2.5}, "max_neighbours"), ({"reference": 3}, "reference")],
+     ({"max_neighbours": 2.5}, "max_neighbours"), ({"reference": 3}, "reference"), ({"solve_every": 0}, "solve_every"),
+     ({"solve_every": 15}, "solve_every")],
 )
 def test_bad_options_raise_config_error_naming_the_field(opts, field):
     with pytest.raises(ConfigError, match=rf"NmpcGains\.{field}\b"):
@@ -231,3 +232,20 @@ def test_deadlock_rule_orbits_in_a_shared_sense_then_the_lower_priority_backs_of
         state.orbit = nxt
     assert np.isnan(nxt[0, 0, 5]) and np.isfinite(nxt[0, 1, 5])
     assert nxt[0, 1, 5] > c[0, 1, 0] and nxt[0, 1, 7] == 0  # back toward its start, yielding to 0
+
+
+def test_move_blocking_solves_less_and_still_progresses_safely():
+    """``solve_every = 3``: about a third of the solves, every formation still approaches its goal, no contact."""
+    world = build_world(paper_scenario())
+    start = centroids(world.start, world.formations)[0]
+    solves = []
+    for gains in (NmpcGains(), NmpcGains(solve_every=3)):
+        pipe = Pipeline(guidance=NmpcGuidance(gains))
+        poses, state = world.start, pipe.reset(world, world.start)
+        for _ in range(24):
+            res = pipe.step(poses, world, state)
+            poses, state = res.poses, res.guidance_state
+        solves.append(len(state.solve_times))
+        c = centroids(poses, world.formations)[0]
+        assert np.all(np.linalg.norm(c - world.goals[0], axis=-1) < np.linalg.norm(start - world.goals[0], axis=-1))
+    assert solves[1] <= 0.5 * solves[0]

@@ -105,6 +105,10 @@ class NmpcGains:
         take the fallback. ``None``: no cap.
     tol : float
         Solver tolerance.
+    solve_every : int
+        A formation re-solves its problem every ``solve_every`` steps and follows the shifted
+        previous plan in between (move blocking; 1 re-solves every step). It must stay below the
+        horizon.
     rollout_stride : int
         The reference rollout evaluates the virtual-structure law every ``rollout_stride`` steps
         and interpolates in between (cost), see `joint_rollout`.
@@ -148,6 +152,7 @@ class NmpcGains:
     step_budget: float | None = None
     tol: float = 1e-4
     rollout_stride: int = 2
+    solve_every: int = 1
     plan_margin: float = 0.35
     reference: VirtualStructureGains = VirtualStructureGains(max_body_speed=1.0)
     heading_gain: float = 0.5
@@ -169,7 +174,7 @@ class NmpcGains:
         if self.solver not in SOLVERS:
             raise bad("solver", f"expected one of {', '.join(SOLVERS)}")
         ints = ("horizon", "max_iter", "max_obstacles", "max_neighbours", "rollout_stride", "stall_steps",
-                "unstick_steps")
+                "unstick_steps", "solve_every")
         for name in ints:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
@@ -178,6 +183,8 @@ class NmpcGains:
             raise bad("horizon", "must be >= 2")
         if self.rollout_stride < 1:
             raise bad("rollout_stride", "must be >= 1")
+        if not 1 <= self.solve_every < self.horizon:
+            raise bad("solve_every", "must be >= 1 and below the horizon")
         for name in ints[1:]:
             if getattr(self, name) < 0:
                 raise bad(name, "must be >= 0")
@@ -529,9 +536,11 @@ class NmpcGuidance:
         _, progress, _ = follow_paths(c, state.paths, state.arclength, state.progress, g.reference.carrot)
         # Everyone's prediction at steps 1..H: the previous plans shifted one step; the joint
         # rollout for a formation without a live plan. Overwritten as this step's plans come in.
-        shifted = np.concatenate([state.predicted[:, :, 2:], np.repeat(state.predicted[:, :, -1:], 2, 2)], 2)
-        live = (state.age == 0)[..., None, None]
-        pred = np.where(live, shifted[:, :, :h], ref)
+        # (A plan solved ``age`` steps ago is followed for ``solve_every`` steps: shift it by age + 1.)
+        idx = np.minimum(np.minimum(state.age, h)[..., None] + 2 + np.arange(h), h)  # (B, M, H)
+        shifted = np.take_along_axis(state.predicted, idx[..., None], axis=2)
+        live = (state.age < g.solve_every)[..., None, None]
+        pred = np.where(live, shifted, ref)
         rho = world.formations.radius()
         inflate = rho[:, None] + world.d_safe + g.obstacle_margin  # (M, 1)
         xmin, xmax, ymin, ymax = world.workspace
@@ -551,6 +560,9 @@ class NmpcGuidance:
                     new_plans[b, m], new_pred[b, m], age[b, m] = 0.0, c[b, m], 0
                     pred[b, m] = c[b, m]
                     state.warm[b][m] = None
+                    continue
+                if age[b, m] < g.solve_every and state.warm[b][m] is not None:  # move blocking: keep the plan
+                    body[b, m] = state.plans[b, m, age[b, m]]
                     continue
                 budget_left = g.step_budget is None or spent < g.step_budget
                 sol = None
