@@ -28,7 +28,7 @@ import numpy as np
 
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.families import grid_crossing
-from formctl.guidance.virtual_structure import plan_paths
+from formctl.guidance.paths import plan_paths
 from formctl.kabsch import kabsch_align
 from formctl.safety.cbf_qp import make_central_filter
 from formctl.simulator import simulate

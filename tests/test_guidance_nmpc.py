@@ -8,7 +8,9 @@ import pytest
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import ConfigError
 from formctl.generators import paper_scenario, random_scenario
-from formctl.guidance.nmpc import BodyNmpc, NmpcGains, NmpcGuidance, joint_rollout, points_along
+from formctl.guidance.nmpc import NmpcGuidance, joint_rollout
+from formctl.guidance.nmpc_body import BodyNmpc, NmpcGains
+from formctl.guidance.paths import points_along
 from formctl.guidance.virtual_structure import VirtualStructureGains, VirtualStructureGuidance
 from formctl.kabsch import centroids, kabsch_align
 from formctl.pipeline import Guidance, Pipeline

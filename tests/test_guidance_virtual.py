@@ -8,13 +8,8 @@ from hypothesis import strategies as st
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.dynamics import unicycle_step
 from formctl.generators import paper_scenario, random_scenario
-from formctl.guidance.virtual_structure import (
-    VirtualStructureGuidance,
-    _segment_clear,
-    follow_paths,
-    inflated_radii,
-    plan_paths,
-)
+from formctl.guidance.paths import _segment_clear, follow_paths, inflated_radii, plan_paths
+from formctl.guidance.virtual_structure import VirtualStructureGuidance
 from formctl.kabsch import centroids, kabsch_align
 from formctl.pipeline import Guidance, Pipeline
 from formctl.registry import resolve

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from formctl.errors import ConfigError
 from formctl.families import grid_crossing, make_family, ring
 from formctl.generators import paper_scenario, random_scenario
-from formctl.guidance.virtual_structure import _segment_clear, plan_paths, segment_clear
+from formctl.guidance.paths import _segment_clear, plan_paths, segment_clear
 from formctl.kabsch import kabsch_align
 from formctl.safety.audit import audit_step, margin_values, unsafe_states
 from formctl.safety.barriers import BarrierParams, central_rows
