@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
+from typing import Any
 
 from formctl.errors import CheckpointError, ConfigError, FormctlError, SolverNotFoundError
 
@@ -81,8 +82,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         interrupted.append(signum)
         raise KeyboardInterrupt
 
+    def unraisable(info: Any) -> None:  # e.g. raised inside a ctypes callback of numba's compiler
+        if info.exc_type is not None and issubclass(info.exc_type, KeyboardInterrupt):
+            threading.Timer(0.05, signal.raise_signal, (signal.SIGINT,)).start()  # again, once out of the callback
+            return
+        previous_hook(info)
+
+    previous_hook = sys.unraisablehook
     if main_thread:
         signal.signal(signal.SIGINT, on_interrupt)
+        sys.unraisablehook = unraisable
     try:
         from formctl.commands.common import check_common_args
 
@@ -107,6 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if main_thread:
             signal.signal(signal.SIGINT, previous)
+            sys.unraisablehook = previous_hook
 
 
 def _interrupted_while_loading(signum: int, frame: object) -> None:

@@ -187,6 +187,11 @@ class RunFolder:
             return None
         entries = sorted(p.name for p in path.iterdir())
         if not (path / MANIFEST).exists():
+            # a run killed while writing its first manifest leaves only that write's temporary file
+            leftovers = [n for n in entries if (m := _TMP.match(n)) and m.group("name") in (MANIFEST, JOURNAL)]
+            for name in leftovers:
+                (path / name).unlink(missing_ok=True)
+            entries = [n for n in entries if n not in leftovers]
             if entries:
                 raise ConfigError(
                     f"{self.flag}: {path} holds files formctl did not write ({_few(entries)}) and no {MANIFEST}; "

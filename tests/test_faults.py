@@ -398,3 +398,25 @@ def test_gymnasium_finds_the_environment_after_import_formctl_alone():
             "print(obs.shape)\n")
     proc = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.parametrize("delay", [1.0, 2.0])
+def test_sigint_during_the_first_compilation_is_quiet(tmp_path, delay):
+    """With no compiled-kernel cache, Ctrl-C lands inside numba's compiler (a ctypes callback swallows
+    the KeyboardInterrupt there): still exit 130, one line, no traceback, and promptly."""
+    env = {**ENV, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    proc = subprocess.Popen([*PY, "run", "random", "--episodes", "40", "--filter", "central", "--projection",
+                             "safe-state", "--out", str(tmp_path / "o")], env=env, stderr=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, text=True, cwd=tmp_path)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode in (130, -signal.SIGINT) and "Traceback" not in err and len(err.splitlines()) <= 1, err
+
+
+def test_a_run_killed_while_writing_its_first_manifest_can_be_rerun(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / ".manifest.json.k1ll3d.tmp").write_text("{")  # what atomic_write leaves when killed mid-write
+    rc, _ = cli(["run", "paper", "--episodes", "1", "--out", out], capsys)
+    assert rc == 0 and (out / "manifest.json").exists() and not list(out.glob("*.tmp"))
