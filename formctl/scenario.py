@@ -34,8 +34,6 @@ __all__ = [
     "CHECKS",
     "TOML_FIELDS",
     "LIMITS",
-    "KEY_SECTIONS",
-    "key_reference",
 ]
 
 #: Size limits of one scenario (a guard against files that would hang or fill memory).
@@ -48,7 +46,7 @@ LIMITS = {
 
 
 def _key(default: Any = MISSING, unit: str = "", doc: str = "") -> Any:
-    """A dataclass field with its unit and meaning in ``metadata`` (rendered by `key_reference`)."""
+    """A dataclass field with its unit and meaning in ``metadata`` (rendered by `formctl.scenario_reference.key_reference`)."""
     return field(default=default, metadata={"unit": unit, "doc": doc})
 
 
@@ -564,42 +562,3 @@ def scenario_to_toml(cfg: ScenarioConfig) -> str:
     for o in cfg.obstacles:
         lines += ["[[obstacles]]", f"center = {val(o.center)}", f"radius = {val(o.radius)}", ""]
     return "\n".join(lines)
-
-
-#: Sections of the TOML file, in order: (table name, dataclass, how often it appears).
-KEY_SECTIONS = (
-    ("scenario", ScenarioSection, "once"),
-    ("robots", RobotsSection, "once"),
-    ("safety", SafetySection, "once"),
-    ("formations", FormationSpec, f"1-{LIMITS['formations']} entries"),
-    ("obstacles", ObstacleSpec, f"0-{LIMITS['obstacles']} entries"),
-)
-
-
-def key_reference() -> str:
-    """The Markdown reference of every scenario TOML key, rendered from the dataclasses.
-
-    One table per section of `KEY_SECTIONS`: key, default (``required`` when there is none),
-    unit, allowed values (from the `CHECKS` checker of the key) and meaning (the field's
-    ``metadata``). docs/scenario.md holds the output; a test keeps them equal.
-    """
-
-    def default(f: Any) -> str:
-        if f.default is MISSING:
-            return "required"
-        if f.default is None:
-            return "(none)"
-        v = f.default
-        return "`" + (f'"{v}"' if isinstance(v, str) else str(list(v) if isinstance(v, tuple) else v)) + "`"
-
-    out = []
-    for section, cls, count in KEY_SECTIONS:
-        header = f"[[{section}]]" if section in ("formations", "obstacles") else f"[{section}]"
-        out += [f"### `{header}` ({count})", "", "| key | default | unit | allowed | meaning |", "|---|---|---|---|---|"]
-        for f in fields(cls):
-            check = CHECKS[section].get(f.name)
-            allowed = getattr(check, "describe", "")
-            out.append(f"| `{f.name}` | {default(f)} | {f.metadata.get('unit') or '-'} | {allowed or '-'} | "
-                       f"{f.metadata.get('doc', '')} |")
-        out.append("")
-    return "\n".join(out)

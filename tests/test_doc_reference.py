@@ -3,7 +3,8 @@
 from dataclasses import fields
 from pathlib import Path
 
-from formctl.scenario import CHECKS, KEY_SECTIONS, key_reference
+from formctl.scenario import CHECKS
+from formctl.scenario_reference import KEY_SECTIONS, key_reference
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "scenario.md"
 BEGIN, END = "<!-- key-reference:begin -->\n", "<!-- key-reference:end -->"
@@ -14,7 +15,7 @@ def test_committed_reference_equals_the_rendered_one():
     committed = text[text.index(BEGIN) + len(BEGIN) : text.index(END)]
     assert committed == key_reference(), (
         "docs/scenario.md is stale; paste the output of "
-        "python -c 'from formctl.scenario import key_reference; print(key_reference())'")
+        "python -c 'from formctl.scenario_reference import key_reference; print(key_reference())'")
 
 
 def test_every_key_has_a_meaning_and_a_checker():
