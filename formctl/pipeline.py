@@ -397,17 +397,10 @@ class Pipeline:
 
         Parameters
         ----------
-        poses : ndarray, shape (B, N, 3)
-            Current poses (m, rad).
-        world : World
-        state : any
-            Guidance state.
-        rng : Generator or sequence of Generators, optional
-            Disturbance source (needed only when the plant draws a disturbance).
-        residual : ndarray, shape (B, N, 2), optional
-            See `control`.
-        plant : Plant, optional
-            See `advance`.
+        poses, world, state, residual
+            As in `control`.
+        rng, plant
+            As in `advance` (``rng`` is needed only when the plant draws a disturbance).
         weights : RewardWeights, optional
             On the fused path (`formctl.fused`: paper law, noise-free unicycle, Kabsch projection or
             none, nothing else, and ``fused``), the step's metrics are computed in the same compiled

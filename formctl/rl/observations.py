@@ -22,6 +22,8 @@ so an observation always lies in its declared space.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from numba import njit
 
@@ -76,19 +78,9 @@ def _to_body(vec: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
 
 
 def local_observations_reference(poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 - World (duck-typed)
-    """The local observation of every robot, in plain numpy (the reference `local_observations` equals).
+    """`local_observations` in plain numpy: the reference the compiled one equals bit for bit.
 
-    Parameters
-    ----------
-    poses : ndarray, shape (B, N, 3)
-        ``[x, y, theta]`` (m, rad).
-    world : World
-        Supplies formations, goals ``(B, M, 2)``, obstacles ``(B, L, 3)`` and the workspace.
-
-    Returns
-    -------
-    ndarray, shape (B, N, 18), float32
-        See the module docstring for the layout.
+    ``poses`` ``(B, N, 3)`` and ``world`` as there; returns ``(B, N, 18)`` float32.
     """
     poses = np.asarray(poses, dtype=float)
     b, n = poses.shape[:2]
@@ -204,6 +196,15 @@ def _observe(x, y, th, cos, sin, group, to_goal, obst, lo, hi, far, out):  # pra
                 row[f] = min(max(row[f], lo[f]), hi[f])
 
 
+@lru_cache(maxsize=32)
+def _bounds64(workspace: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """`observation_bounds` as float64, once per workspace (the compiled kernel clips to them)."""
+    lo, hi = observation_bounds(np.array(workspace))
+    lo, hi = lo.astype(np.float64), hi.astype(np.float64)
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
+
+
 def local_observations(poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 - World (duck-typed)
     """The local observation of every robot (compiled; equal bit for bit to `local_observations_reference`).
 
@@ -227,9 +228,9 @@ def local_observations(poses: np.ndarray, world) -> np.ndarray:  # noqa: ANN001 
     # cos, sin and the centroids stay in numpy: its SIMD cos/sin may round differently from the
     # compiled ones, and the reference uses numpy's.
     to_goal = np.ascontiguousarray((world.goals - centroids(p, fs))[:, fs.group])
-    lo, hi = observation_bounds(world.workspace)
+    lo, hi = _bounds64(tuple(float(v) for v in world.workspace))
     out = np.empty((b, n, OBS_DIM))
     _observe(np.ascontiguousarray(p[..., 0]), np.ascontiguousarray(p[..., 1]), th, np.cos(th), np.sin(th),
              fs.group.astype(np.int64), to_goal, np.ascontiguousarray(world.obstacles, dtype=np.float64),
-             lo.astype(np.float64), hi.astype(np.float64), FAR, out)
+             lo, hi, FAR, out)
     return out.astype(np.float32)
