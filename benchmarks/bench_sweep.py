@@ -5,7 +5,10 @@ included), on the same spec in fresh output folders (nothing reused), one after 
 run of this script; the metrics of every backend are checked identical. The machine load (1-minute load average)
 is printed before and after, since these are ratios of wall times on shared cores. Usage::
 
-    python benchmarks/bench_sweep.py [--horizon 400] [--episodes 40] [--workers 2] [--no-ray]
+    python benchmarks/bench_sweep.py [--horizon 400] [--episodes 40] [--workers 2] [--rounds 3] [--no-ray]
+
+With several rounds, the backends run interleaved (serial, local, ray, serial, ...) and the ratios
+are those of the median wall times, so a burst of load on the shared cores skews one round only.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -73,6 +77,7 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=400)
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--no-ray", action="store_true")
     args = ap.parse_args()
     print(f"CPUs: {os.cpu_count()}; load average before: {os.getloadavg()[0]:.2f}")
@@ -84,21 +89,25 @@ def main() -> None:
         spec.write_text(SPEC.format(episodes=args.episodes, horizon=args.horizon))
         n = spec_for(args.horizon, args.episodes).cell_count()
         print(f"cells: {n} ({args.episodes} episodes x {args.horizon} steps each)")
-        t_serial = timed(spec, tmp / "serial", "--workers", "1")
-        print(f"serial (--workers 1):        {t_serial:6.1f} s   ({cell_seconds(tmp / 'serial')})")
-        t_local = timed(spec, tmp / "local", "--workers", str(args.workers))
-        print(f"local, {args.workers} workers:           {t_local:6.1f} s   ({cell_seconds(tmp / 'local')})   "
-              f"speed-up vs serial x{t_serial / t_local:.2f}")
-        same = metrics(tmp / "serial") == metrics(tmp / "local")
+        backends = {"serial": ["--workers", "1"], "local": ["--workers", str(args.workers)]}
         if not args.no_ray:
-            t_ray = timed(spec, tmp / "ray", "--backend", "ray", "--workers", str(args.workers))
-            print(f"ray, local {args.workers}-CPU cluster:    {t_ray:6.1f} s   ({cell_seconds(tmp / 'ray')}, "
-                  f"ray start-up included)   ray / local = {t_ray / t_local:.2f}")
-            same = same and metrics(tmp / "serial") == metrics(tmp / "ray")
-        print(f"identical metrics.json across backends: {same}")
-        print(f"CPU seconds our processes got per wall second (the cores this machine gave us): "
-              f"serial {_cpu(tmp / 'serial') / t_serial:.2f}, local {_cpu(tmp / 'local') / t_local:.2f}"
-              + ("" if args.no_ray else f", ray {_cpu(tmp / 'ray') / t_ray:.2f}"))
+            backends["ray"] = ["--backend", "ray", "--workers", str(args.workers)]
+        walls: dict[str, list[float]] = {b: [] for b in backends}
+        same = True
+        for r in range(args.rounds):
+            for b, flags in backends.items():
+                out = tmp / f"{b}{r}"
+                walls[b].append(timed(spec, out, *flags))
+                print(f"round {r}: {b:7s} {walls[b][-1]:6.1f} s   ({cell_seconds(out)}; "
+                      f"{_cpu(out) / walls[b][-1]:.2f} CPU s per wall s)")
+                same = same and metrics(out) == metrics(tmp / "serial0")
+        med = {b: statistics.median(w) for b, w in walls.items()}
+        print(f"median of {args.rounds}: serial {med['serial']:.1f} s, local ({args.workers} workers) "
+              f"{med['local']:.1f} s   speed-up vs serial x{med['serial'] / med['local']:.2f}")
+        if "ray" in med:
+            print(f"median of {args.rounds}: ray, local {args.workers}-CPU cluster (start-up included) "
+                  f"{med['ray']:.1f} s   ray / local = {med['ray'] / med['local']:.2f}")
+        print(f"identical metrics.json across backends and rounds: {same}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -1,6 +1,7 @@
 """The slot-tracking design: casadi linearisation vs finite differences, LQR stability."""
 
 import casadi as ca
+import pytest
 import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
@@ -88,3 +89,22 @@ def test_tracking_law_feedforward_is_exact_and_errors_decay():
         slot = slot + 0.2 * v
     assert np.linalg.norm(p[0, 0, :2] - slot[0, 0]) < 1e-3
     assert abs(p[0, 0, 2]) < 1e-2
+
+
+@given(st.floats(0.05, 0.5), st.floats(0.02, 0.5), st.floats(0.05, 2.0), st.floats(0.0, 1.2))
+def test_lqr_gain_equals_python_control_dlqr(dt, e_max, w_max, speed):
+    control = pytest.importorskip("control")
+    d = design_tracking_gains(dt=dt, lookahead=0.2, e_max=e_max, w_max=w_max, speed=speed)
+    k, _, eig = control.dlqr(d.A, d.B, np.eye(2) / e_max**2, np.eye(2) / w_max**2)
+    np.testing.assert_allclose(d.K, k, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.sort_complex(d.eigenvalues), np.sort_complex(eig), rtol=1e-9, atol=1e-12)
+
+
+def test_building_a_virtual_structure_does_not_import_python_control():
+    import subprocess
+    import sys
+
+    code = ("import sys; from formctl.guidance.virtual_structure import default_track_gain; default_track_gain(); "
+            "print('control' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

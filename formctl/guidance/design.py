@@ -1,4 +1,4 @@
-"""Design of the slot-tracking gains: casadi linearisation, LQR with python-control.
+"""Design of the slot-tracking gains: casadi linearisation, discrete LQR from the Riccati equation.
 
 Every robot tracks its moving formation slot through a look-ahead point
 ``P = p + l [cos theta, sin theta]`` (feedback linearisation): with
@@ -9,8 +9,9 @@ the point moves with the reference velocity ``r`` plus a correction ``w``. The d
 error map (forward Euler, step ``dt``) of ``x = [e_x, e_y, theta]`` with
 ``e = P - P_ref`` (the reference point moving at ``r``) is `error_step`. Its Jacobians,
 taken by casadi at an operating point (heading ``theta0``, reference speed along it), give
-``A, B``; the position-error block is regulated by a discrete LQR
-(``control.dlqr``), the heading being the zero dynamics of the look-ahead transform. The
+``A, B``; the position-error block is regulated by a discrete LQR (the DARE solved by
+``scipy.linalg.solve_discrete_are``, as ``control.dlqr`` does; importing python-control would
+cost every process that builds a virtual structure about a second), the heading being the zero dynamics of the look-ahead transform. The
 closed loop is the discrete one: stable means every eigenvalue strictly inside the unit circle.
 
 Weights follow Bryson's rule: ``Q = I / e_max^2`` (largest acceptable tracking error, m),
@@ -128,7 +129,7 @@ class TrackingDesign:
 def design_tracking_gains(
     dt: float = 0.2, lookahead: float = 0.2, e_max: float = 0.1, w_max: float = 0.3, speed: float = 0.8
 ) -> TrackingDesign:
-    """Linearise the slot-tracking error (casadi) and design its gain by discrete LQR (python-control).
+    """Linearise the slot-tracking error (casadi) and design its gain by discrete LQR.
 
     Parameters
     ----------
@@ -147,13 +148,15 @@ def design_tracking_gains(
     -------
     TrackingDesign
     """
-    import control
+    from scipy.linalg import solve_discrete_are
 
     a3, b3 = linearize_tracking(dt, lookahead, 0.0, speed)
     a, b = a3[:2, :2], b3[:2, :]
     q = np.eye(2) / e_max**2
     r = np.eye(2) / w_max**2
-    k, _, eig = control.dlqr(a, b, q, r)
+    p = solve_discrete_are(a, b, q, r)
+    k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+    eig = np.linalg.eigvals(a - b @ k)
     return TrackingDesign(
         A=a, B=b, K=np.asarray(k), eigenvalues=np.asarray(eig), dt=dt, lookahead=lookahead,
         e_max=e_max, w_max=w_max, speed=speed,
