@@ -1,9 +1,11 @@
 """Guidance laws on random scenarios and multi-formation layouts, filter central + safe-state projection.
 
 For every (family, law, condition): success %, mean time to goal, collisions per episode and the
-wall and CPU (process) time per episode (CPU time is what to compare on a shared machine), all episodes run through `formctl.evaluation.evaluate` on the same
-scenarios and disturbance seeds. Families: ``random`` (`random_scenario(seed)`) and those of
-`benchmarks/layouts.py`. Run::
+wall and CPU (process) time per episode (CPU time is what to compare on a shared machine), all
+episodes run through `formctl.evaluation.evaluate` on the same scenarios and disturbance seeds.
+Families: ``random`` (`random_scenario(seed)`), the library's scenario families
+(`formctl.families.FAMILIES`: ``grid-crossing``, ``ring``, ``gap``, ... at their default sizes;
+``all`` for every one) and the fixed layouts of `benchmarks/layouts.py` (``ring6``, ``grid16``, ...). Run::
 
     OMP_NUM_THREADS=1 taskset -c 0 python benchmarks/bench_layouts.py --family ring8 --episodes 5 \
         --laws virtual,nmpc [--conditions nominal,disturbed] [--seed 10000] [--json out.json]
@@ -25,6 +27,7 @@ from layouts import LAYOUTS  # noqa: E402
 
 from formctl.builder import PipelineSpec, build_pipeline  # noqa: E402
 from formctl.evaluation import evaluate  # noqa: E402
+from formctl.families import FAMILIES, make_family  # noqa: E402
 from formctl.generators import random_scenario  # noqa: E402
 
 
@@ -41,8 +44,14 @@ def main() -> None:
     args = ap.parse_args()
     print(f"{'family':<8} {'law':<8} {'cond':<9} {'ep':>3} {'success %':>9} {'ttg s':>6} {'coll/ep':>7} "
           f"{'wall s/ep':>9} {'cpu s/ep':>8}", flush=True)
-    for fam in args.family.split(","):
-        make = random_scenario if fam == "random" else LAYOUTS[fam]
+    names = [f for part in args.family.split(",") for f in (FAMILIES if part == "all" else [part])]
+    for fam in names:
+        if fam == "random":
+            make = random_scenario
+        elif fam in FAMILIES:
+            make = lambda s, fam=fam: make_family(fam, s)  # noqa: E731
+        else:
+            make = LAYOUTS[fam]
         seeds = list(range(args.seed, args.seed + args.episodes))
         cfgs = [make(s) for s in seeds]
         for law in args.laws.split(","):

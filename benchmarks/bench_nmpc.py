@@ -4,7 +4,8 @@ Runs the NMPC guidance (fatrop, the default) in closed loop (no filter, no proje
 paper preset and a few random scenarios. Every body problem the controller solves is solved
 again on the identical parameter vector by: fatrop cold (the reference-following initial guess),
 IPOPT cold (same guess) and IPOPT warm (the controller's shifted primal and dual guess).
-Prints the median and 99th percentile solve time of each, failures, and the largest difference
+Body problems on which no constraint binds take the exact closed-form optimum (`BodyNmpc.solve_free`)
+and no NLP; they are counted and timed apart. Prints the median and 99th percentile solve time of each, failures, and the largest difference
 between the fatrop and IPOPT plans. ``--record FILE`` keeps some instances with constraints on which both agree
 (parameters and both solutions) for the tests. Run it on one core::
 
@@ -45,12 +46,27 @@ def main() -> None:
     build = guidance.problem
     wrapped: set[int] = set()
 
+    free = {"hit": [], "declined": 0}
+
     def problem(n_obs, n_oth, dt, solver=None):
         prob = build(n_obs, n_oth, dt, solver)
         if solver is None and id(prob) not in wrapped:
             wrapped.add(id(prob))
             prob.solve = timed(prob, prob.solve, build(n_obs, n_oth, dt, "ipopt"))
+            prob.solve_free = counted(prob.solve_free)
         return prob
+
+    def counted(solve_free):
+        def run(p):
+            t = time.perf_counter()
+            sol = solve_free(p)
+            if sol is None:
+                free["declined"] += 1
+            else:
+                free["hit"].append(time.perf_counter() - t)
+            return sol
+
+        return run
 
     def timed(prob, solve, ref):
         def run(p, x0=None, lam_g=None):
@@ -90,6 +106,13 @@ def main() -> None:
         if len(ms):
             print(f"{k:<14} {np.median(ms):10.2f} {np.percentile(ms, 99):8.2f} {np.median(cms):11.2f} "
                   f"{np.percentile(cms, 99):8.2f} {fails[k]:7d} {len(ms):7d}")
+    hit = np.asarray(free["hit"]) * 1e3
+    if len(hit):
+        print(f"{'closed form':<14} {np.median(hit):10.3f} {np.percentile(hit, 99):8.3f} {'':>11} {'':>8} {0:7d} "
+              f"{len(hit):7d}")
+    print(f"body problems where no constraint binds (exact closed-form optimum, no NLP): {len(hit)} of "
+          f"{len(hit) + free['declined']} ({len(hit) / max(len(hit) + free['declined'], 1):.0%}); the NLP rows above "
+          f"are the others, each solved by every solver / start")
     fw, iw = np.asarray(times["fatrop warm"]), np.asarray(times["ipopt warm"])
     ic = np.asarray(times["ipopt cold"])
     print(f"ipopt warm / fatrop warm: median {np.median(iw) / np.median(fw):.2f}x, "

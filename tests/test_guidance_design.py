@@ -1,8 +1,8 @@
 """The slot-tracking design: casadi linearisation vs finite differences, LQR stability."""
 
 import casadi as ca
-import pytest
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 

@@ -1,9 +1,12 @@
 """NMPC guidance: constraints, fatrop = IPOPT, warm start, budget and fallback chain, determinism, options."""
 
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.errors import ConfigError
@@ -251,3 +254,72 @@ def test_move_blocking_solves_less_and_still_progresses_safely():
         c = centroids(poses, world.formations)[0]
         assert np.all(np.linalg.norm(c - world.goals[0], axis=-1) < np.linalg.norm(start - world.goals[0], axis=-1))
     assert solves[1] <= 0.5 * solves[0]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(-np.pi, np.pi),
+       st.floats(0.05, 1.3), st.floats(0.0, 0.1), st.integers(0, 2), st.integers(0, 1), st.integers(0, 2**31))
+def test_closed_form_is_the_global_optimum_where_no_constraint_binds(x, y, vx, vy, heading, speed, wiggle, n_obs,
+                                                                     n_oth, seed):
+    g = NmpcGains(tol=1e-9)
+    prob, nlp_solver = _problems(g, n_obs, n_oth)
+    rng = np.random.default_rng(seed)
+    z0 = np.array([x, y, vx, vy])
+    d = np.array([np.cos(heading), np.sin(heading)])
+    ref = z0[:2] + np.outer(0.2 * speed * np.arange(1, H + 1), d) + wiggle * np.sin(np.arange(H))[:, None]
+    obs = np.column_stack([z0[:2] + rng.uniform(-4, 4, (n_obs, 2)), rng.uniform(0.3, 1.2, n_obs)])
+    others = z0[:2] + rng.uniform(-6, 6, (n_oth, 1, 2)) + np.linspace(0, 1, H)[None, :, None] * rng.normal(size=(n_oth, 1, 2))
+    p = prob.params(z0, ref, obs, others, BOX, 2.65)
+    free, nlp = prob.solve_free(p), nlp_solver.solve(p)
+    if free is None:
+        return
+    pos = prob.predict(z0, free["u"])[1:]  # feasible by construction ...
+    assert (np.linalg.norm(free["u"], axis=1) < g.v_body).all()
+    assert (np.linalg.norm(pos[:, None] - obs[None, :, :2], axis=-1) >= obs[None, :, 2]).all()
+    assert (np.linalg.norm(pos[None] - others, axis=-1) >= 2.65).all()
+    # ... and no plan of the NLP tracks better (its slacks may dip below zero within the solver's
+    # tolerance, so its own cost is compared without them): the relaxation's minimiser is the global one.
+    assert nlp["success"] and _tracking_cost(g, z0, ref, nlp["u"]) >= free["cost"] - 1e-12
+    assert free["cost"] == pytest.approx(_tracking_cost(g, z0, ref, free["u"]), rel=1e-12)
+    if n_obs + n_oth == 0:  # convex: the solver finds the same point
+        np.testing.assert_allclose(free["u"], nlp["u"], atol=1e-6)
+        np.testing.assert_allclose(free["x"], nlp["x"], atol=1e-6)  # the same decision vector layout
+
+
+def _tracking_cost(g, z0, ref, u):
+    pos = z0[:2] + 0.2 * np.cumsum(u, axis=0)
+    w = np.full(H, g.q)
+    w[-1] = g.q_terminal
+    prev = np.vstack([z0[2:], u[:-1]])
+    return float((w * ((pos - ref) ** 2).sum(1)).sum() + g.r_v * (u**2).sum() + g.r_d * ((u - prev) ** 2).sum())
+
+
+@lru_cache(maxsize=8)
+def _problems(g, n_obs, n_oth):
+    return BodyNmpc(g, n_obs, n_oth, 0.2), BodyNmpc(g, n_obs, n_oth, 0.2, "ipopt")
+
+
+def test_closed_form_declines_active_bounds_and_other_rows():
+    prob = BodyNmpc(NmpcGains(), 0, 0, 0.2)
+    fast = np.column_stack([0.3 * np.arange(1, H + 1), np.zeros(H)])  # 1.5 m/s > v_body
+    slow = fast / 3
+    p = prob.params(np.zeros(4), slow, np.zeros((0, 3)), np.zeros((0, H, 2)), BOX, 2.65)
+    assert prob.solve_free(p) is not None
+    p = prob.params(np.zeros(4), fast, np.zeros((0, 3)), np.zeros((0, H, 2)), BOX, 2.65)
+    assert prob.solve_free(p) is None
+    p = prob.params(np.zeros(4), slow, np.zeros((0, 3)), np.zeros((0, H, 2)), np.array([-10, 0.5, -10, 10.0]), 2.65)
+    assert prob.solve_free(p) is None  # the plan would leave the box
+    # Rows that do not bind leave the free optimum (the relaxation's minimiser is feasible)...
+    one = BodyNmpc(NmpcGains(tol=1e-9), 1, 1, 0.2, "ipopt")
+    parked_far = np.full((1, H, 2), 50.0)
+    p = one.params(np.zeros(4), slow, FAR, parked_far, BOX, 2.65)
+    free = one.solve_free(p)
+    np.testing.assert_allclose(free["u"], prob.solve_free(prob.params(np.zeros(4), slow, np.zeros((0, 3)),
+                                                                       np.zeros((0, H, 2)), BOX, 2.65))["u"])
+    np.testing.assert_allclose(free["u"], one.solve(p)["u"], atol=1e-6)
+    assert free["x"].shape == (one.nx,)
+    # ... one that binds sends the problem to the solver.
+    on_path = np.array([[0.5, 0.0, 0.3]])
+    assert one.solve_free(one.params(np.zeros(4), slow, on_path, parked_far, BOX, 2.65)) is None
+    in_the_way = np.tile([[1.0, 0.5]], (H, 1))[None]
+    assert one.solve_free(one.params(np.zeros(4), slow, FAR, in_the_way, BOX, 2.65)) is None

@@ -257,13 +257,16 @@ class NmpcGuidance:
                     box = np.array([xmin + rho[m], xmax - rho[m], ymin + rho[m], ymax - rho[m]])
                     p = prob.params(z0, ref[b, m], o, others, box, d_sep)
                     w = state.warm[b][m] if self.warm_start else None
-                    if w is not None and w["key"] == (n_obs, n_oth):
+                    sol = prob.solve_free(p)  # no constraint binds: the exact optimum, no NLP
+                    if sol is None and w is not None and w["key"] == (n_obs, n_oth) and w["lam_g"] is None:
+                        sol = prob.solve(p, prob.shift(w["x"]))  # after a closed form: its plan, no duals
+                    elif sol is None and w is not None and w["key"] == (n_obs, n_oth):
                         sol = prob.solve(p, prob.shift(w["x"]), prob.shift_duals(w["lam_g"]))
                         if not sol["success"] and (g.step_budget is None or spent + sol["time"] < g.step_budget):
                             spent += sol["time"]  # a failed warm start is retried once from the cold guess
                             state.failures += 1
                             sol = prob.solve(p)
-                    else:
+                    elif sol is None:
                         sol = prob.solve(p)
                     spent += sol["time"]
                     state.solve_times.append(sol["time"])

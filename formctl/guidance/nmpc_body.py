@@ -260,6 +260,77 @@ class BodyNmpc:
                 warm_start_mult_bound_push=1e-6)))
         self.stride = nx + nu
         self._u_index = np.concatenate([k * self.stride + nx + np.arange(2) for k in range(h)])
+        self._free = self._free_solution_maps()
+
+    def _free_solution_maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Linear maps of the body problem with every constraint dropped (slacks at zero).
+
+        Per axis the cost is ``sum_k w_k (p0 + dt (L v)_k - ref_k)^2 + r_v |v|^2 + r_d |D v - e0 v_prev|^2``
+        (``L`` lower-triangular ones, ``D`` the first difference): its minimiser is
+        ``v = G ref - s p0 + c v_prev``; returns ``G (H, H)``, ``s (H,)`` and ``c (H,)``.
+        """
+        g, h, dt = self.gains, self.h, self.dt
+        w = np.full(h, g.q)
+        w[-1] = g.q_terminal
+        low = np.tril(np.ones((h, h)))
+        diff = np.eye(h) - np.eye(h, k=-1)
+        hess = dt**2 * low.T @ (w[:, None] * low) + g.r_v * np.eye(h) + g.r_d * diff.T @ diff
+        gmat = np.linalg.solve(hess, dt * low.T * w[None, :])
+        e0 = np.zeros(h)
+        e0[0] = g.r_d
+        return gmat, gmat.sum(1), np.linalg.solve(hess, e0)
+
+    def solve_free(self, p: np.ndarray) -> dict[str, Any] | None:
+        """The exact optimum of the body problem when none of its constraints binds.
+
+        Dropping the speed, box, obstacle and separation rows (slacks at zero) leaves a quadratic
+        cost under linear dynamics, whose minimiser is linear in the parameters
+        (`_free_solution_maps`). That problem is a relaxation of this one, and the slacks cost
+        nothing at zero; so where its minimiser keeps every speed below ``v_body``, every position
+        in the box, outside every inflated obstacle and ``d_sep`` from every other formation's
+        predicted centroid, it is this problem's global optimum, and no NLP is needed. Returns None
+        when a constraint would be violated (then `solve` it).
+
+        Returns
+        -------
+        dict or None
+            As `solve`; ``status`` is ``"closed form"``, ``iterations`` 0 and ``lam_g`` None.
+        """
+        t0, c0 = time.perf_counter(), time.process_time()
+        nx, h, n_obs, n_oth = self.NX, self.h, self.n_obs, self.n_oth
+        z0, ref = p[:nx], p[nx : nx + 2 * h].reshape(h, 2)
+        at = nx + 2 * h
+        obs = p[at : at + 3 * n_obs].reshape(n_obs, 3)  # (centre, inflated radius) rows, as `params` packs them
+        at += 3 * n_obs
+        oth = p[at : at + 2 * h * n_oth].reshape(n_oth, h, 2)
+        box, d_sep = p[-5:-1], p[-1]
+        gmat, s, c = self._free
+        v = gmat @ ref - s[:, None] * z0[None, :2] + c[:, None] * z0[None, 2:]
+        pos = z0[:2] + self.dt * np.cumsum(v, axis=0)
+        margin = 1e-6  # m (and m^2/s^2): a plan on a constraint's edge goes to the solver
+        if ((v**2).sum(1).max() > self.gains.v_body**2 - margin or (pos[:, 0] < box[0] + margin).any()
+                or (pos[:, 0] > box[1] - margin).any() or (pos[:, 1] < box[2] + margin).any()
+                or (pos[:, 1] > box[3] - margin).any()):
+            return None
+        if n_obs and (((pos[:, None] - obs[None, :, :2]) ** 2).sum(-1) < (obs[None, :, 2] + margin) ** 2).any():
+            return None
+        if n_oth and (((pos[None] - oth) ** 2).sum(-1) < (d_sep + margin) ** 2).any():
+            return None
+        x = np.zeros(self.nx)
+        pts = np.vstack([z0[:2], pos])
+        prev = np.vstack([z0[2:], v])
+        for k in range(h + 1):
+            x[k * self.stride : k * self.stride + 2] = pts[k]
+            x[k * self.stride + 2 : k * self.stride + nx] = prev[k]
+            if k < h:
+                x[k * self.stride + nx : k * self.stride + nx + 2] = v[k]
+        g = self.gains
+        w = np.full(h, g.q)
+        w[-1] = g.q_terminal
+        cost = float((w * ((pos - ref) ** 2).sum(1)).sum() + g.r_v * (v**2).sum()
+                     + g.r_d * ((v - prev[:-1]) ** 2).sum())
+        return {"u": v, "x": x, "lam_g": None, "success": True, "status": "closed form", "iterations": 0,
+                "cost": cost, "time": time.perf_counter() - t0, "cpu": time.process_time() - c0}
 
     def params(self, z0: np.ndarray, ref: np.ndarray, obs: np.ndarray, others: np.ndarray, box: np.ndarray,
                d_sep: float) -> np.ndarray:

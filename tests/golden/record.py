@@ -4,9 +4,11 @@ Recorded once, before the control step was consolidated into `Pipeline.step`, wi
 
     .venv/bin/python tests/golden/record.py
 
-Re-record only when a change of numbers is intended, and say so in the commit. Re-recorded so
-far: the ``nmpc-central-safe`` case, once, after the NMPC law was rewritten (multiple shooting for
-fatrop, joint virtual-structure reference); every other case is still the original recording. Every case runs
+Re-record only when a change of numbers is intended, and say so in the commit; ``record.py CASE ...``
+re-records only the named simulate cases. Re-recorded so far: the ``nmpc-central-safe`` case, twice:
+after the NMPC law was rewritten (multiple shooting for fatrop, joint virtual-structure reference),
+and when body problems on which no constraint binds took their closed-form optimum instead of
+fatrop's (equal to the solver's tolerance, 1e-4); every other case is still the original recording. Every case runs
 the public entry points (`simulate`, `FormationVecEnv`, `pipeline_step_jacobians`), so the same
 function produces the arrays before and after a refactor.
 """
@@ -122,6 +124,13 @@ def record_all() -> dict[str, np.ndarray]:
 
 if __name__ == "__main__":
     sys.path.insert(0, str(HERE.parents[1]))
-    arrays = record_all()
+    if len(sys.argv) > 1:  # re-record only the named simulate cases, keep every other array as it is
+        with np.load(GOLDEN) as old:
+            arrays = {k: old[k] for k in old.files if k != "__machine__"}
+        for name in sys.argv[1:]:
+            arrays = {k: v for k, v in arrays.items() if not k.startswith(f"sim:{name}/")}
+            arrays.update({f"sim:{name}/{k}": v for k, v in run_simulate(name).items()})
+    else:
+        arrays = record_all()
     np.savez_compressed(GOLDEN, __machine__=np.array(machine_signature()), **arrays)
     print(f"wrote {GOLDEN} ({GOLDEN.stat().st_size / 1e6:.2f} MB, {len(arrays)} arrays)")
