@@ -7,7 +7,10 @@ is printed before and after, since these are ratios of wall times on shared core
 
     python benchmarks/bench_sweep.py [--horizon 400] [--episodes 40] [--workers 2] [--rounds 3] [--no-ray]
 
-With several rounds, the backends run interleaved (serial, local, ray, serial, ...) and the ratios
+Ray runs twice: ``ray`` starts (and stops) its own local Ray with ``--workers`` CPUs inside the
+sweep, as ``formctl sweep --backend ray`` does on a laptop (about 4 s of start-up and shut-down on
+this VM); ``ray-cluster`` connects with ``--address`` to a local cluster started once before the
+rounds (``ray start --head --num-cpus W``), as on an existing cluster. With several rounds, the backends run interleaved (serial, local, ray, serial, ...) and the ratios
 are those of the median wall times, so a burst of load on the shared cores skews one round only.
 """
 
@@ -72,6 +75,16 @@ def _cpu(out: Path) -> float:
     return sum(c["cpu_s"] for c in json.loads((out / "cells.json").read_text())["cells"])
 
 
+def _start_cluster(temp: Path, cpus: int) -> str:
+    """``ray start --head`` with ``cpus`` CPUs; returns its address."""
+    temp.mkdir(parents=True, exist_ok=True)
+    port = "6388"
+    subprocess.run([sys.executable, "-m", "ray.scripts.scripts", "start", "--head", f"--num-cpus={cpus}",
+                    f"--port={port}", "--include-dashboard=false", "--disable-usage-stats"],
+                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return f"127.0.0.1:{port}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--horizon", type=int, default=400)
@@ -90,8 +103,11 @@ def main() -> None:
         n = spec_for(args.horizon, args.episodes).cell_count()
         print(f"cells: {n} ({args.episodes} episodes x {args.horizon} steps each)")
         backends = {"serial": ["--workers", "1"], "local": ["--workers", str(args.workers)]}
+        cluster = None
         if not args.no_ray:
             backends["ray"] = ["--backend", "ray", "--workers", str(args.workers)]
+            cluster = _start_cluster(tmp / "ray", args.workers)
+            backends["ray-cluster"] = ["--backend", "ray", "--address", cluster]
         walls: dict[str, list[float]] = {b: [] for b in backends}
         same = True
         for r in range(args.rounds):
@@ -105,9 +121,14 @@ def main() -> None:
         print(f"median of {args.rounds}: serial {med['serial']:.1f} s, local ({args.workers} workers) "
               f"{med['local']:.1f} s   speed-up vs serial x{med['serial'] / med['local']:.2f}")
         if "ray" in med:
-            print(f"median of {args.rounds}: ray, local {args.workers}-CPU cluster (start-up included) "
+            print(f"median of {args.rounds}: ray, its own local {args.workers}-CPU Ray (start-up included) "
                   f"{med['ray']:.1f} s   ray / local = {med['ray'] / med['local']:.2f}")
+            print(f"median of {args.rounds}: ray, existing local {args.workers}-CPU cluster (--address) "
+                  f"{med['ray-cluster']:.1f} s   ray / local = {med['ray-cluster'] / med['local']:.2f}")
         print(f"identical metrics.json across backends and rounds: {same}")
+        if cluster is not None:
+            subprocess.run([sys.executable, "-m", "ray.scripts.scripts", "stop", "--force"], check=False,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -37,9 +37,15 @@ def test_symmetric_head_on_deadlock_resolves_by_priority(resolve):
     assert bool(roll.success[0]) is resolve
 
 
-def test_planner_blocked_gap_resolves_by_replanning():
-    # gap seed 0: the largest formation has no path at plan_margin and stalls at the wall.
+def test_planner_blocked_gap_resolves_by_replanning(monkeypatch):
+    # gap seed 0: the largest formation has no path at plan_margin; a planner keeping the full
+    # inflation (no shrinking) sends it straight at the wall, where it stalls until re-planned.
+    from formctl.guidance import paths
+
     world = build_world([layouts.gap(0, 3)])
+    planned = simulate(world, _pipe(deadlock_window=0), horizon=400, record=False)
+    assert planned.success[0] and planned.collisions[0] == 0  # the shrinking planner threads the gap
+    monkeypatch.setattr(paths, "SHRINK", (1.0,))
     off = simulate(world, _pipe(deadlock_window=0), horizon=400, record=False)
     on = simulate(world, _pipe(), horizon=400, record=False)
     assert not off.success[0]

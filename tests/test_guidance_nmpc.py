@@ -239,6 +239,29 @@ def test_deadlock_rule_orbits_in_a_shared_sense_then_the_lower_priority_backs_of
     assert nxt[0, 1, 5] > c[0, 1, 0] and nxt[0, 1, 7] == 0  # back toward its start, yielding to 0
 
 
+def test_deadlock_rule_in_a_crowd_backs_off_every_body_but_the_highest_priority_one_at_once():
+    from formctl.scenario import FormationSpec, ScenarioConfig
+
+    # Three squares bound across a common centre, stalled there on the first try.
+    ang = np.pi / 2 + 2 * np.pi * np.arange(3) / 3
+    forms = tuple(FormationSpec(start=(7 * np.cos(a), 7 * np.sin(a)), goal=(-7 * np.cos(a), -7 * np.sin(a)),
+                                shape="square") for a in ang)
+    world = build_world(ScenarioConfig(formations=forms))
+    guidance = NmpcGuidance()
+    state = guidance.reset(world, world.start)
+    g = guidance.gains
+    c = 1.6 * np.stack([np.cos(ang), np.sin(ang)], -1)[None]  # 2.77 m apart: all three near each other
+    state.progress[:] = 5.4
+    state.stall[:] = g.stall_steps - 1
+    _, orbit = guidance._deadlock_rule(c, world, state)
+    assert (orbit[0, :, 4] == 1).all()  # first stall of each
+    assert np.isnan(orbit[0, 0, 5]) and np.linalg.norm(orbit[0, 0, 1:3]) == pytest.approx(g.unstick_speed)
+    assert np.isfinite(orbit[0, 1:, 5]).all() and (orbit[0, 1:, 1:3] == 0).all()  # 1 and 2 back off ...
+    assert orbit[0, 1, 7] == 0 and orbit[0, 2, 7] in (0, 1)  # ... from a higher-priority neighbour
+    back = orbit[0, 1:, 5:7]
+    assert (np.linalg.norm(back, axis=1) > np.linalg.norm(c[0, 1:], axis=1)).all()  # outward, along their paths
+
+
 def test_move_blocking_solves_less_and_still_progresses_safely():
     """``solve_every = 3``: about a third of the solves, every formation still approaches its goal, no contact."""
     world = build_world(paper_scenario())
@@ -323,3 +346,16 @@ def test_closed_form_declines_active_bounds_and_other_rows():
     assert one.solve_free(one.params(np.zeros(4), slow, on_path, parked_far, BOX, 2.65)) is None
     in_the_way = np.tile([[1.0, 0.5]], (H, 1))[None]
     assert one.solve_free(one.params(np.zeros(4), slow, FAR, in_the_way, BOX, 2.65)) is None
+
+
+@pytest.mark.parametrize("n_obs, n_oth", [(0, 0), (1, 1), (2, 0)])
+def test_closed_form_multipliers_are_the_solvers(n_obs, n_oth):
+    # A later solve warm-starts from a closed-form plan with these, as from a solved one.
+    prob = BodyNmpc(NmpcGains(tol=1e-10), n_obs, n_oth, 0.2, "ipopt")
+    z0 = np.array([0.0, 0.0, 0.2, -0.1])
+    ref = np.outer(0.12 * np.arange(1, H + 1), [1.0, 0.3])
+    p = prob.params(z0, ref, np.tile([5.0, 5.0, 0.5], (n_obs, 1)), np.full((n_oth, H, 2), 30.0), BOX, 2.65)
+    free, nlp = prob.solve_free(p), prob.solve(p)
+    assert free is not None and nlp["success"]
+    np.testing.assert_allclose(free["lam_g"], nlp["lam_g"], atol=1e-4)  # IPOPT's barrier on the slack bounds
+    assert np.abs(nlp["lam_g"]).max() > 0.1  # not trivially zero

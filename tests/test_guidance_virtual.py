@@ -54,6 +54,30 @@ def test_path_goes_around_a_blocking_obstacle():
     np.testing.assert_allclose(np.linalg.norm(path[[0, -1]] - [[-6, 0], [6, 0]], axis=1), 0.0)
 
 
+def test_a_passage_too_narrow_for_the_full_inflation_is_threaded_not_driven_through():
+    from dataclasses import replace
+
+    world = build_world(paper_scenario()).take([0])
+    # A wall of obstacles across x = 0 from y = -10 to 10, every gap 1.2 m between edges: closed
+    # to the formations' inflated discs (each obstacle grows by rho + d_safe + margin > 0.6 m).
+    ys = np.arange(-10.0, 10.01, 2.0)
+    obstacles = np.column_stack([np.zeros_like(ys), ys, np.full_like(ys, 0.4)])[None]
+    # Starts and goals 0.3 m off an obstacle's line: the straight segments run through obstacles.
+    world = replace(world, obstacles=obstacles, goals=np.array([[[6.0, 0.3], [6.0, 4.3], [6.0, -3.7]]]))
+    start = np.array([[[-6.0, 0.3], [-6.0, 4.3], [-6.0, -3.7]]])
+    assert (inflated_radii(world, 0.35)[0] - 0.4 > 0.6).all()
+    paths = plan_paths(world, start, margin=0.35)
+    for m in range(3):
+        p = paths[0, m]
+        ok = _segment_clear(p[:-1], p[1:], obstacles[0, :, :2], np.full(len(ys), 0.4))
+        assert np.diag(ok).all(), f"formation {m}: the path runs through an obstacle"
+        assert len(np.unique(p, axis=0)) > 2
+    # No way at all (the wall closed): the straight segment, as before.
+    closed = replace(world, obstacles=np.column_stack([np.zeros(21), np.linspace(-10, 10, 21), np.full(21, 0.6)])[None])
+    p = plan_paths(closed, start, margin=0.35)[0, 0]
+    np.testing.assert_allclose(np.unique(p, axis=0), np.sort(np.stack([start[0, 0], closed.goals[0, 0]]), axis=0))
+
+
 def test_follow_paths_straight_line():
     paths = np.array([[[[0.0, 0.0], [10.0, 0.0], [10.0, 0.0]]]])
     arc = np.array([[[0.0, 10.0, 10.0]]])

@@ -230,7 +230,7 @@ class NmpcGuidance:
         near = dist < world.d_group + g.park_clearance
         parked = ((np.linalg.norm(c - world.goals, axis=-1) < 0.5 * world.goal_radius)
                   & (np.linalg.norm(state.velocity, axis=-1) < 1e-2) & ~near.any(-1))
-        obs_gap = self._obstacle_gaps(world, c, ref, inflate)  # (B, M, L)
+        obs_gap, ref_edge = self._obstacle_gaps(world, c, ref, inflate)  # (B, M, L)
         body = np.zeros((b_n, m_n, 2))
         new_plans, new_pred, age = state.plans.copy(), state.predicted.copy(), state.age + 1
         d_sep = world.d_group + g.group_margin
@@ -250,7 +250,8 @@ class NmpcGuidance:
                 sol = None
                 if g.max_iter > 0 and budget_left:
                     z0 = np.concatenate([c[b, m], state.velocity[b, m]])
-                    o = self._relevant_obstacles(obs_b, obs_gap[b, m], inflate[m, 0], g.reach, g.max_obstacles)
+                    o = self._relevant_obstacles(obs_b, obs_gap[b, m], ref_edge[b, m], inflate[m, 0], world.d_safe,
+                                                 g.reach, g.max_obstacles)
                     others = self._relevant_others(pred[b], c[b], ref[b, m], m, d_sep + g.reach, g.max_neighbours)
                     n_obs, n_oth = len(o), len(others)
                     prob = self.problem(n_obs, n_oth, world.dt)
@@ -258,9 +259,7 @@ class NmpcGuidance:
                     p = prob.params(z0, ref[b, m], o, others, box, d_sep)
                     w = state.warm[b][m] if self.warm_start else None
                     sol = prob.solve_free(p)  # no constraint binds: the exact optimum, no NLP
-                    if sol is None and w is not None and w["key"] == (n_obs, n_oth) and w["lam_g"] is None:
-                        sol = prob.solve(p, prob.shift(w["x"]))  # after a closed form: its plan, no duals
-                    elif sol is None and w is not None and w["key"] == (n_obs, n_oth):
+                    if sol is None and w is not None and w["key"] == (n_obs, n_oth):
                         sol = prob.solve(p, prob.shift(w["x"]), prob.shift_duals(w["lam_g"]))
                         if not sol["success"] and (g.step_budget is None or spent + sol["time"] < g.step_budget):
                             spent += sol["time"]  # a failed warm start is retried once from the cold guess
@@ -351,8 +350,15 @@ class NmpcGuidance:
         sense = np.where((tangent * (gdir - gdir[rows, nearest])).sum(-1) >= 0, 1.0, -1.0)
         sense = np.where(orbit[..., 3] != 0, -orbit[..., 3], sense)  # the last orbit did not help
         tries = orbit[..., 4] + start
-        spin = start & (tries <= 2)
-        back = start & (tries > 2) & (np.arange(m_n)[None] > nearest)  # the lower priority yields
+        # In a crowd (two or more formations near) orbiting one pushes into another: every body that
+        # has a higher-priority one near backs off at once, from the nearest of those.
+        idx = np.arange(m_n)
+        close = dist < world.d_group + g.unstick_zone
+        higher = close & (idx[None, None, :] < idx[None, :, None])
+        crowd = (close.sum(-1) >= 2) & higher.any(-1)
+        nearest = np.where(crowd, np.where(higher, dist, np.inf).argmin(-1), nearest)
+        back = start & (((tries > 2) & (idx[None] > nearest)) | crowd)  # the lower priority yields
+        spin = start & (tries <= 2) & ~back
         orbit[start, 0] = g.unstick_steps
         orbit[start, 4] = tries[start]
         orbit[spin, 1:3] = (g.unstick_speed * sense[..., None] * tangent)[spin]
@@ -371,19 +377,29 @@ class NmpcGuidance:
         return out
 
     @staticmethod
-    def _obstacle_gaps(world: World, c: np.ndarray, ref: np.ndarray, inflate: np.ndarray) -> np.ndarray:
-        """Closest approach of each body's position and reference to each inflated obstacle edge, ``(B, M, L)`` m."""
-        pts = np.concatenate([c[:, :, None], ref], 2)  # (B, M, H+1, 2)
+    def _obstacle_gaps(world: World, c: np.ndarray, ref: np.ndarray, inflate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest approach of each body's position and reference to each inflated obstacle edge, and of
+        the reference alone to each obstacle's edge, both ``(B, M, L)`` m."""
         obs = world.obstacles  # (B, L, 3)
-        d = np.linalg.norm(pts[:, :, :, None] - obs[:, None, None, :, :2], axis=-1).min(2)  # (B, M, L)
-        return d - obs[:, None, :, 2] - inflate[None, :, :]
+        d_ref = np.linalg.norm(ref[:, :, :, None] - obs[:, None, None, :, :2], axis=-1).min(2)  # (B, M, L)
+        d_now = np.linalg.norm(c[:, :, None] - obs[:, None, :, :2], axis=-1)
+        edge = obs[:, None, :, 2]
+        return np.minimum(d_ref, d_now) - edge - inflate[None, :, :], d_ref - edge
 
     @staticmethod
-    def _relevant_obstacles(obs: np.ndarray, gap: np.ndarray, inflate: float, reach: float, n: int) -> np.ndarray:
-        """The (at most ``n``) obstacles ``(k, 3)`` within ``reach`` of the body, nearest first, radius inflated."""
+    def _relevant_obstacles(obs: np.ndarray, gap: np.ndarray, ref_edge: np.ndarray, inflate: float, floor: float,
+                            reach: float, n: int) -> np.ndarray:
+        """The (at most ``n``) obstacles ``(k, 3)`` within ``reach`` of the body, nearest first, radius inflated.
+
+        The inflation is the formation's disc (``inflate``), but never more than the reference's own
+        clearance (less 5 cm) nor less than ``floor``: where the planned reference threads a gap
+        narrower than the disc (a rigid formation's robots pass where its bounding disc does not),
+        the body may follow it; the filter certifies the robots.
+        """
         idx = np.argsort(gap, kind="stable")[:n]
         idx = idx[gap[idx] < reach]
-        return np.column_stack([obs[idx, :2], obs[idx, 2] + inflate])
+        grow = np.clip(ref_edge[idx] - 0.05, floor, inflate)
+        return np.column_stack([obs[idx, :2], obs[idx, 2] + grow])
 
     @staticmethod
     def _relevant_others(pred: np.ndarray, c: np.ndarray, ref: np.ndarray, m: int, reach: float, n: int) -> np.ndarray:

@@ -294,7 +294,8 @@ class BodyNmpc:
         Returns
         -------
         dict or None
-            As `solve`; ``status`` is ``"closed form"``, ``iterations`` 0 and ``lam_g`` None.
+            As `solve`; ``status`` is ``"closed form"``, ``iterations`` 0, and ``lam_g`` the
+            multipliers of this optimum (`_free_duals`), so a later solve warm-starts from it.
         """
         t0, c0 = time.perf_counter(), time.process_time()
         nx, h, n_obs, n_oth = self.NX, self.h, self.n_obs, self.n_oth
@@ -329,8 +330,37 @@ class BodyNmpc:
         w[-1] = g.q_terminal
         cost = float((w * ((pos - ref) ** 2).sum(1)).sum() + g.r_v * (v**2).sum()
                      + g.r_d * ((v - prev[:-1]) ** 2).sum())
-        return {"u": v, "x": x, "lam_g": None, "success": True, "status": "closed form", "iterations": 0,
-                "cost": cost, "time": time.perf_counter() - t0, "cpu": time.process_time() - c0}
+        return {"u": v, "x": x, "lam_g": self._free_duals(v, pos, ref, prev[:-1], w), "success": True,
+                "status": "closed form", "iterations": 0, "cost": cost, "time": time.perf_counter() - t0,
+                "cpu": time.process_time() - c0}
+
+    def _free_duals(self, v: np.ndarray, pos: np.ndarray, ref: np.ndarray, last: np.ndarray,
+                    w: np.ndarray) -> np.ndarray:
+        """The constraint multipliers (casadi's sign: ``grad f + J_g' lam_g = 0``) at a closed-form optimum.
+
+        Every inequality row is inactive there except the slacks' bounds ``s >= 0`` (multiplier minus
+        the slack's unit price); the dynamics' multipliers ``mu_k = [mu_p, mu_w]`` follow backward
+        from ``mu_H = 0``: ``mu_p,k = mu_p,k+1 - 2 q_k (p_k+1 - ref_k)``, ``mu_w,k = 2 r_d (v_k - v_k-1)``.
+        They let the next solve warm-start from this plan exactly as from a solved one.
+        """
+        g, h, n_obs, n_oth = self.gains, self.h, self.n_obs, self.n_oth
+        mu = np.zeros((h + 1, self.NX))
+        for k in range(h - 1, -1, -1):
+            mu[k, :2] = mu[k + 1, :2] - 2.0 * w[k] * (pos[k] - ref[k])
+            mu[k, 2:] = 2.0 * g.r_d * (v[k] - last[k])
+        lam = np.zeros(self.ng)
+        at = 0
+        for k in range(h):
+            if k == 0:
+                lam[at : at + self.NX] = mu[0]
+                at += self.NX
+            lam[at : at + self.NX] = mu[k + 1]
+            at += self.NX + 1 + n_obs + n_oth + 4
+            if n_obs + n_oth:
+                lam[at : at + n_obs] = -g.obstacle_slack_weight
+                lam[at + n_obs : at + n_obs + n_oth] = -g.slack_weight
+                at += n_obs + n_oth
+        return lam
 
     def params(self, z0: np.ndarray, ref: np.ndarray, obs: np.ndarray, others: np.ndarray, box: np.ndarray,
                d_sep: float) -> np.ndarray:

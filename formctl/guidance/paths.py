@@ -47,8 +47,8 @@ def segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.n
 
 
 def _plan_one(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: np.ndarray, box: np.ndarray,
-              sides: int, cache: dict | None = None, clear_fn=None) -> np.ndarray:
-    """Shortest visibility-graph path ``(W, 2)`` from ``start`` to ``goal`` around circles.
+              sides: int, cache: dict | None = None, clear_fn=None) -> np.ndarray | None:
+    """Shortest visibility-graph path ``(W, 2)`` from ``start`` to ``goal`` around circles (None: no path).
 
     The obstacle vertices and their mutual visibility depend only on the (possibly shrunk) radii
     and the box, so formations of the same size in one environment share them through
@@ -89,7 +89,7 @@ def _plan_one(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: n
     graph = np.where(clear, length, 0.0)
     dist, pred = shortest_path(graph, method="D", directed=False, indices=0, return_predecessors=True)
     if not np.isfinite(dist[1]):
-        return np.stack([start, goal])
+        return None
     node, order = 1, [1]
     while node != 0:
         node = pred[node]
@@ -97,8 +97,17 @@ def _plan_one(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: n
     return pts[order[::-1]]
 
 
+#: Fractions of the inflation (formation radius + d_safe + margin) kept around each obstacle when
+#: the planner finds no path with the full one: clutter can close every passage to a formation's
+#: bounding disc that its robots, tracking their slots, still pass (the filter certifies them).
+SHRINK = (1.0, 0.6, 0.3, 0.0)
+
+
 def plan_paths(world: World, start: np.ndarray, margin: float = 0.35, sides: int = 16, dense: bool = False) -> np.ndarray:
     """Plan every formation's centroid path around the inflated obstacles.
+
+    Where no path clears the full inflation, the inflation shrinks (`SHRINK`) until one does; with
+    none even around the bare obstacles, the path is the straight segment to the goal.
 
     Parameters
     ----------
@@ -128,8 +137,15 @@ def plan_paths(world: World, start: np.ndarray, margin: float = 0.35, sides: int
         for m in range(world.formations.n_formations):
             pad = rho[m] + 0.2
             box = np.array([xmin + pad, xmax - pad, ymin + pad, ymax - pad])
-            row.append(_plan_one(start[b, m], world.goals[b, m], world.obstacles[b, :, :2], radii[b, m], box, sides,
-                                 cache, _segment_clear if dense else segment_clear))
+            edge = world.obstacles[b, :, 2]
+            path = None
+            for keep in SHRINK:  # no way around the full disc: thread a narrower passage, then none
+                path = _plan_one(start[b, m], world.goals[b, m], world.obstacles[b, :, :2],
+                                 edge + keep * (radii[b, m] - edge), box, sides, cache,
+                                 _segment_clear if dense else segment_clear)
+                if path is not None:
+                    break
+            row.append(np.stack([start[b, m], world.goals[b, m]]) if path is None else path)
         paths.append(row)
     w = max(len(p) for row in paths for p in row)
     out = np.empty((world.batch, world.formations.n_formations, w, 2))
