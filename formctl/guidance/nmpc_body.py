@@ -16,6 +16,7 @@ import casadi as ca
 import numpy as np
 
 from formctl.errors import ConfigError
+from formctl.guidance._nmpc_kernels import free_plan
 from formctl.guidance.virtual_structure import VirtualStructureGains
 
 __all__ = ["SOLVERS", "NmpcGains", "BodyNmpc"]
@@ -261,6 +262,16 @@ class BodyNmpc:
         self.stride = nx + nu
         self._u_index = np.concatenate([k * self.stride + nx + np.arange(2) for k in range(h)])
         self._free = self._free_solution_maps()
+        # Rows of g, stage by stage (see the loop above): [x_0 - z0 (stage 0)], gap (4), speed,
+        # obstacles (L), others (K), box (4), slack bounds (L + K when any).
+        starts = np.cumsum([0] + self.stage_ng[:-1])
+        starts[0] += nx
+        self._gap_rows = (starts[:, None] + np.arange(nx)).ravel()
+        bounds = starts + nx + 1 + n_obstacles + n_others + 4
+        self._obs_slack_rows = (bounds[:, None] + np.arange(n_obstacles)).ravel()
+        self._oth_slack_rows = (bounds[:, None] + n_obstacles + np.arange(n_others)).ravel()
+        self._weights = np.full(h, g.q)
+        self._weights[-1] = g.q_terminal
 
     def _free_solution_maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Linear maps of the body problem with every constraint dropped (slacks at zero).
@@ -295,72 +306,25 @@ class BodyNmpc:
         -------
         dict or None
             As `solve`; ``status`` is ``"closed form"``, ``iterations`` 0, and ``lam_g`` the
-            multipliers of this optimum (`_free_duals`), so a later solve warm-starts from it.
+            multipliers of this optimum, so a later solve warm-starts from it as from a solved
+            plan: every inequality row is inactive but the slacks' bounds ``s >= 0`` (minus the
+            slack's unit price), and the dynamics' multipliers ``mu_k = [mu_p, mu_w]`` follow
+            backward from ``mu_H = 0``: ``mu_p,k = mu_p,k+1 - 2 q_k (p_k+1 - ref_k)``,
+            ``mu_w,k = 2 r_d (v_k - v_k-1)`` (casadi's sign, ``grad f + J_g' lam_g = 0``).
+            Compiled (`formctl.guidance._nmpc_kernels.free_plan`).
         """
         t0, c0 = time.perf_counter(), time.process_time()
-        nx, h, n_obs, n_oth = self.NX, self.h, self.n_obs, self.n_oth
-        z0, ref = p[:nx], p[nx : nx + 2 * h].reshape(h, 2)
-        at = nx + 2 * h
-        obs = p[at : at + 3 * n_obs].reshape(n_obs, 3)  # (centre, inflated radius) rows, as `params` packs them
-        at += 3 * n_obs
-        oth = p[at : at + 2 * h * n_oth].reshape(n_oth, h, 2)
-        box, d_sep = p[-5:-1], p[-1]
+        g, h = self.gains, self.h
         gmat, s, c = self._free
-        v = gmat @ ref - s[:, None] * z0[None, :2] + c[:, None] * z0[None, 2:]
-        pos = z0[:2] + self.dt * np.cumsum(v, axis=0)
-        margin = 1e-6  # m (and m^2/s^2): a plan on a constraint's edge goes to the solver
-        if ((v**2).sum(1).max() > self.gains.v_body**2 - margin or (pos[:, 0] < box[0] + margin).any()
-                or (pos[:, 0] > box[1] - margin).any() or (pos[:, 1] < box[2] + margin).any()
-                or (pos[:, 1] > box[3] - margin).any()):
+        v, x, lam = np.empty((h, 2)), np.zeros(self.nx), np.empty(self.ng)
+        cost = free_plan(np.ascontiguousarray(p, dtype=float), gmat, s, c, self._weights, h, self.n_obs, self.n_oth,
+                         float(self.dt), float(g.v_body), float(g.r_v), float(g.r_d), float(g.obstacle_slack_weight),
+                         float(g.slack_weight), self.stride, self._gap_rows, self._obs_slack_rows,
+                         self._oth_slack_rows, v, x, lam)
+        if cost < 0.0:
             return None
-        if n_obs and (((pos[:, None] - obs[None, :, :2]) ** 2).sum(-1) < (obs[None, :, 2] + margin) ** 2).any():
-            return None
-        if n_oth and (((pos[None] - oth) ** 2).sum(-1) < (d_sep + margin) ** 2).any():
-            return None
-        x = np.zeros(self.nx)
-        pts = np.vstack([z0[:2], pos])
-        prev = np.vstack([z0[2:], v])
-        for k in range(h + 1):
-            x[k * self.stride : k * self.stride + 2] = pts[k]
-            x[k * self.stride + 2 : k * self.stride + nx] = prev[k]
-            if k < h:
-                x[k * self.stride + nx : k * self.stride + nx + 2] = v[k]
-        g = self.gains
-        w = np.full(h, g.q)
-        w[-1] = g.q_terminal
-        cost = float((w * ((pos - ref) ** 2).sum(1)).sum() + g.r_v * (v**2).sum()
-                     + g.r_d * ((v - prev[:-1]) ** 2).sum())
-        return {"u": v, "x": x, "lam_g": self._free_duals(v, pos, ref, prev[:-1], w), "success": True,
-                "status": "closed form", "iterations": 0, "cost": cost, "time": time.perf_counter() - t0,
-                "cpu": time.process_time() - c0}
-
-    def _free_duals(self, v: np.ndarray, pos: np.ndarray, ref: np.ndarray, last: np.ndarray,
-                    w: np.ndarray) -> np.ndarray:
-        """The constraint multipliers (casadi's sign: ``grad f + J_g' lam_g = 0``) at a closed-form optimum.
-
-        Every inequality row is inactive there except the slacks' bounds ``s >= 0`` (multiplier minus
-        the slack's unit price); the dynamics' multipliers ``mu_k = [mu_p, mu_w]`` follow backward
-        from ``mu_H = 0``: ``mu_p,k = mu_p,k+1 - 2 q_k (p_k+1 - ref_k)``, ``mu_w,k = 2 r_d (v_k - v_k-1)``.
-        They let the next solve warm-start from this plan exactly as from a solved one.
-        """
-        g, h, n_obs, n_oth = self.gains, self.h, self.n_obs, self.n_oth
-        mu = np.zeros((h + 1, self.NX))
-        for k in range(h - 1, -1, -1):
-            mu[k, :2] = mu[k + 1, :2] - 2.0 * w[k] * (pos[k] - ref[k])
-            mu[k, 2:] = 2.0 * g.r_d * (v[k] - last[k])
-        lam = np.zeros(self.ng)
-        at = 0
-        for k in range(h):
-            if k == 0:
-                lam[at : at + self.NX] = mu[0]
-                at += self.NX
-            lam[at : at + self.NX] = mu[k + 1]
-            at += self.NX + 1 + n_obs + n_oth + 4
-            if n_obs + n_oth:
-                lam[at : at + n_obs] = -g.obstacle_slack_weight
-                lam[at + n_obs : at + n_obs + n_oth] = -g.slack_weight
-                at += n_obs + n_oth
-        return lam
+        return {"u": v, "x": x, "lam_g": lam, "success": True, "status": "closed form", "iterations": 0,
+                "cost": float(cost), "time": time.perf_counter() - t0, "cpu": time.process_time() - c0}
 
     def params(self, z0: np.ndarray, ref: np.ndarray, obs: np.ndarray, others: np.ndarray, box: np.ndarray,
                d_sep: float) -> np.ndarray:

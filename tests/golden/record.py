@@ -5,10 +5,11 @@ Recorded once, before the control step was consolidated into `Pipeline.step`, wi
     .venv/bin/python tests/golden/record.py
 
 Re-record only when a change of numbers is intended, and say so in the commit; ``record.py CASE ...``
-re-records only the named simulate cases. Re-recorded so far: the ``nmpc-central-safe`` case, twice:
-after the NMPC law was rewritten (multiple shooting for fatrop, joint virtual-structure reference),
-and when body problems on which no constraint binds took their closed-form optimum instead of
-fatrop's (equal to the solver's tolerance, 1e-4); every other case is still the original recording. Every case runs
+re-records only the named simulate cases. Re-recorded so far: the ``nmpc-central-safe`` case, three
+times: after the NMPC law was rewritten (multiple shooting for fatrop, joint virtual-structure
+reference); when body problems on which no constraint binds took their closed-form optimum instead
+of fatrop's (equal to the solver's tolerance, 1e-4); and when that closed form was compiled (sums in
+another order: 9e-15 m). Every other case is still the original recording. Every case runs
 the public entry points (`simulate`, `FormationVecEnv`, `pipeline_step_jacobians`), so the same
 function produces the arrays before and after a refactor.
 """
