@@ -1,4 +1,4 @@
-"""No-regret safeguards: the goal fade and the progress monitor."""
+"""No-regret safeguards: the goal fade, the proximity fade and the progress monitor."""
 
 import numpy as np
 import pytest
@@ -10,7 +10,7 @@ from formctl.errors import ConfigError
 from formctl.generators import paper_scenario, random_scenario
 from formctl.kabsch import centroids
 from formctl.safety.gate import ConstantGate, ResidualGate
-from formctl.safety.safeguard import GoalFadeGate, ProgressMonitorGate, no_regret_gate
+from formctl.safety.safeguard import GoalFadeGate, ProgressMonitorGate, ProximityFadeGate, no_regret_gate
 from formctl.simulator import make_rngs, simulate
 from formctl.world import build_world
 
@@ -82,7 +82,44 @@ def test_named_gates_and_the_monitor_reset_between_runs():
     b = simulate(world, pipe, rng=make_rngs([0, 1]), horizon=120)  # same objects: the monitor must start fresh
     np.testing.assert_array_equal(a.poses, b.poses)
     assert isinstance(no_regret_gate(ResidualGate()).base, GoalFadeGate)
+    assert isinstance(no_regret_gate(ResidualGate()).base.base, ProximityFadeGate)
+    assert isinstance(no_regret_gate(ResidualGate(), proximity=None).base.base, ResidualGate)
 
 
 def test_paper_preset_keeps_the_paper_gate():
     assert PipelineSpec().gate == "min-rule"
+
+
+@given(st.floats(-12.0, 12.0), st.floats(-12.0, 12.0), st.floats(0.1, 2.0), st.integers(0, 11))
+def test_proximity_fade_is_the_base_gate_times_the_clearance_ramp(x, y, ramp, robot):
+    # Move one robot anywhere; its lambda follows its smallest margin, computed here by hand.
+    poses = WORLD.start.copy()
+    poses[0, robot, :2] = (x, y)
+    lam = ProximityFadeGate(ConstantGate(1.0), ramp).gate(poses, WORLD)
+    p, group = poses[0, :, :2], WORLD.formations.group
+    for i in range(WORLD.n_robots):
+        margins = [np.linalg.norm(p[i] - o[:2]) - o[2] - WORLD.d_safe for o in WORLD.obstacles[0]]
+        margins += [np.linalg.norm(p[i] - p[j]) - WORLD.d_min for j in range(WORLD.n_robots) if group[j] != group[i]]
+        assert lam[0, i] == pytest.approx(np.clip(min(margins) / ramp, 0.0, 1.0), abs=1e-12)
+
+
+def test_proximity_fade_is_off_at_contact_and_ignores_the_own_formation():
+    poses = WORLD.start.copy()
+    o = WORLD.obstacles[0, 0]
+    poses[0, 0, :2] = o[:2] + [o[2] + WORLD.d_safe, 0.0]  # on the margin of obstacle 0
+    lam = ProximityFadeGate(ResidualGate()).gate(poses, WORLD)
+    assert lam[0, 0] == pytest.approx(0.0, abs=1e-12)
+    # A lone formation: nothing of another formation near, no obstacle: the base gate, unchanged.
+    solo = build_world(random_scenario(3)).take([0])
+    from dataclasses import replace
+
+    solo = replace(solo, obstacles=solo.obstacles[:, :0])
+    one = solo.formations.group == 0
+    p = solo.start.copy()
+    p[0, ~one, :2] += 100.0  # the other formations far away
+    np.testing.assert_array_equal(ProximityFadeGate(ConstantGate(0.7)).gate(p, solo)[0, one], 0.7)
+
+
+def test_bad_proximity_ramp_is_refused():
+    with pytest.raises(ConfigError, match="gate.ramp"):
+        ProximityFadeGate(ConstantGate(1.0), 0.0)

@@ -6,6 +6,9 @@ a blockage that the guidance alone would clear. Two composable gates bound that 
 
 * `GoalFadeGate` multiplies a base gate by a ramp that reaches 0 inside the goal region, so the
   last metres are the guidance law's (a converging law then settles instead of orbiting);
+* `ProximityFadeGate` multiplies a base gate by a ramp that reaches 0 as a robot comes within
+  ``d_safe`` of an obstacle's edge or ``d_min`` of a robot of another formation, so contacts
+  are approached under the guidance law's own repulsion, not the residual's;
 * `ProgressMonitorGate` watches every formation's distance to its goal and switches the residual
   off for a formation (for the rest of the episode) when, over a window, it stops making the
   progress the guidance law is designed to make.
@@ -26,7 +29,7 @@ from formctl.kabsch import centroids
 from formctl.pipeline import Gate
 from formctl.world import World
 
-__all__ = ["GoalFadeGate", "ProgressMonitorGate", "no_regret_gate"]
+__all__ = ["GoalFadeGate", "ProximityFadeGate", "ProgressMonitorGate", "no_regret_gate"]
 
 
 def _goal_distance(poses: np.ndarray, world: World) -> np.ndarray:
@@ -59,6 +62,50 @@ class GoalFadeGate:
         """``lambda`` per robot, ``(B, N)`` in [0, 1]."""
         ramp = np.clip((_goal_distance(poses, world) - world.goal_radius) / self.fade, 0.0, 1.0)
         return self.base.gate(poses, world) * ramp[:, world.formations.group]
+
+    def reset(self) -> None:
+        """Reset the base gate's state, if it has any."""
+        reset = getattr(self.base, "reset", None)
+        if reset is not None:
+            reset()
+
+
+@dataclass(frozen=True)
+class ProximityFadeGate:
+    """``lambda = base * clip(clearance / ramp, 0, 1)`` per robot.
+
+    ``clearance`` is the robot's smallest margin: ``||p - o_l|| - r_l - d_safe`` to every obstacle
+    and ``||p - p_j|| - d_min`` to every robot ``j`` of another formation (its own formation's
+    geometry is the projection's job), metres.
+
+    Parameters
+    ----------
+    base : Gate
+    ramp : float
+        Margin at which the residual is fully on, metres; at zero margin it is off.
+    """
+
+    base: Gate
+    ramp: float = 0.5
+    name: str = "proximity-fade"
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.ramp) and self.ramp > 0):
+            raise ConfigError(f"gate.ramp: must be a finite distance > 0 (m), got {self.ramp}")
+
+    def gate(self, poses: np.ndarray, world: World) -> np.ndarray:
+        """``lambda`` per robot, ``(B, N)`` in [0, 1]."""
+        p = poses[..., :2]
+        clearance = np.full(p.shape[:2], np.inf)
+        if world.obstacles.shape[1]:
+            d = np.linalg.norm(p[:, :, None] - world.obstacles[:, None, :, :2], axis=-1)
+            clearance = (d - world.obstacles[:, None, :, 2]).min(-1) - world.d_safe
+        group = world.formations.group
+        if world.formations.n_formations > 1:
+            d = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
+            d = np.where(group[:, None] == group[None, :], np.inf, d)
+            clearance = np.minimum(clearance, d.min(-1) - world.d_min)
+        return self.base.gate(poses, world) * np.clip(clearance / self.ramp, 0.0, 1.0)
 
     def reset(self) -> None:
         """Reset the base gate's state, if it has any."""
@@ -135,8 +182,8 @@ class ProgressMonitorGate:
 
 
 def no_regret_gate(base: Gate, *, fade: float = 1.0, window: int = 50, min_progress: float = 0.25,
-                   settle: float = 0.3) -> ProgressMonitorGate:
-    """The full safeguard: the progress monitor over the goal fade over ``base``.
+                   settle: float = 0.3, proximity: float | None = 1.0) -> ProgressMonitorGate:
+    """The full safeguard: the progress monitor over the goal fade over the proximity fade over ``base``.
 
     Parameters
     ----------
@@ -146,5 +193,8 @@ def no_regret_gate(base: Gate, *, fade: float = 1.0, window: int = 50, min_progr
         `GoalFadeGate` ramp width, metres.
     window, min_progress, settle
         `ProgressMonitorGate` parameters (steps, m, m).
+    proximity : float or None
+        `ProximityFadeGate` ramp, metres (None: no proximity fade).
     """
-    return ProgressMonitorGate(GoalFadeGate(base, fade), window, min_progress, settle)
+    inner = base if proximity is None else ProximityFadeGate(base, proximity)
+    return ProgressMonitorGate(GoalFadeGate(inner, fade), window, min_progress, settle)
