@@ -146,3 +146,20 @@ def test_control_projection_moves_no_state_and_stays_safe():
     np.testing.assert_allclose(roll.poses[0, 1:], unicycle_step(roll.poses[0, :-1], roll.controls[0], world.dt),
                                atol=1e-12)
     assert roll.collisions.sum() == 0 and roll.safety_violations.sum() == 0
+
+
+def test_two_formations_shortening_their_steps_toward_each_other_keep_the_centroid_margin():
+    # Regression (ring family, seed 20014, step 108): two formations near each other both took
+    # non-uniform steps, each within the margin against the other's unmoved centroid, and together
+    # broke it (2.498 m < d_group). Each may now spend only half the margin.
+    from formctl.evaluation import scenario_configs
+    from formctl.simulator import simulate
+
+    world = build_world(scenario_configs("family:ring", 1, 20014))
+    pipe = build_pipeline(PipelineSpec(filter="central", projection="safe-state"))
+    roll = simulate(world, pipe, horizon=130)
+    c = centroids(roll.poses[0], world.formations)  # (T + 1, M, 2)
+    d = np.linalg.norm(c[:, :, None] - c[:, None], axis=-1) + np.eye(c.shape[1]) * 1e3
+    assert d.min(axis=(1, 2))[100:].min() < world.d_group + 0.1  # the close encounter happens ...
+    assert d.min() >= world.d_group  # ... and keeps the separation
+    assert roll.safety_violations[0] == 0 and roll.collisions[0] == 0

@@ -286,8 +286,11 @@ def safe_fraction_kernel(x, y, sx, sy, obs, ws, d_pair, d_obs, r_ws, use_ws, bet
 @njit(cache=True)
 def uniform_group_kernel(x, y, sx, sy, starts, counts, d_group, beta):  # pragma: no cover - compiled
     """The formation rule of `SafeKabschProjection.fractions`, in place on ``beta (B, N)``: a formation
-    whose centroid, moved by the shortened steps ``beta * (sx, sy)``, breaks a centroid barrier with
-    another formation (``h1 < min(h0, 0)``) takes its members' smallest ``beta`` for all of them."""
+    whose centroid, moved by the shortened steps ``beta * (sx, sy)``, spends more than half of a
+    centroid barrier's margin toward another formation (``g . dc < -max(h0, 0) / 2``, ``g`` the unit
+    vector from the other centroid, ``dc`` its own centroid's move) takes its members' smallest
+    ``beta`` for all of them (a uniform step keeps its centroid). Both halves together keep the
+    barrier: the distance is convex, so ``d1 >= d0 + g . (dc_m - dc_k) >= d0 - max(h0, 0)``."""
     nb = x.shape[0]
     nm = starts.shape[0]
     c0x, c0y, c1x, c1y = np.empty(nm), np.empty(nm), np.empty(nm), np.empty(nm)
@@ -305,9 +308,12 @@ def uniform_group_kernel(x, y, sx, sy, starts, counts, d_group, beta):  # pragma
             for k in range(nm):
                 if k == m:
                     continue
-                h0 = np.sqrt((c0x[m] - c0x[k]) ** 2 + (c0y[m] - c0y[k]) ** 2) - d_group
-                h1 = np.sqrt((c1x[m] - c1x[k]) ** 2 + (c1y[m] - c1y[k]) ** 2) - d_group
-                if h1 < min(h0, 0.0):
+                ex, ey = c0x[m] - c0x[k], c0y[m] - c0y[k]
+                d0 = np.sqrt(ex * ex + ey * ey)
+                if d0 <= 0.0:  # coincident centroids: no direction (the numpy reference's zero gradient)
+                    continue
+                slope = (ex * (c1x[m] - c0x[m]) + ey * (c1y[m] - c0y[m])) / d0
+                if slope < -0.5 * max(d0 - d_group, 0.0):
                     worse = True
                     break
             if worse:

@@ -9,9 +9,11 @@ so the limits below are sufficient, not approximate:
 
 * obstacle and workspace barriers: ``beta_i <= h / (-grad h . d_i)`` when the step ``d_i`` lowers ``h``;
 * robot pairs: each robot may spend half of ``h_ij`` (the two halves add up to ``h_ij``);
-* formation pairs: a formation whose shortened steps would push its centroid into another
-  formation's margin takes the uniform step ``beta = min_i beta_i`` instead; a uniform step
-  keeps its centroid (and the Kabsch fit) exactly where they were.
+* formation pairs: a formation whose shortened steps would move its centroid toward another
+  formation by more than half of their margin (tangent bound) takes the uniform step
+  ``beta = min_i beta_i`` instead; a uniform step keeps its centroid (and the Kabsch fit) exactly
+  where they were, and two halves add up to the margin (an earlier rule let each formation spend
+  the whole margin against the other's unmoved centroid, so two together could break it).
 
 `make_control_projection` is the physically realisable alternative: no state jump at all,
 the Kabsch slots enter the proposed controls as a formation-keeping term, which the safety
@@ -26,7 +28,7 @@ import numpy as np
 
 from formctl.dynamics import OMEGA, THETA, V
 from formctl.errors import ConfigError
-from formctl.kabsch import KabschFit, kabsch_align, validate_alpha
+from formctl.kabsch import KabschFit, centroids, kabsch_align, validate_alpha
 from formctl.safety._block_kernels import safe_fraction_kernel, uniform_group_kernel
 from formctl.safety.barriers import BarrierParams, group_barrier, obstacle_barrier, pair_barrier, workspace_barrier
 from formctl.world import World
@@ -107,10 +109,12 @@ class SafeKabschProjection:
             )
         elif fs.n_formations > 1:
             d = world.d_group + self.params.buffer
-            h0, _ = group_barrier(poses, fs, d)
-            moved = poses[..., :2] + beta[..., None] * step
-            h1, _ = group_barrier(moved, fs, d)
-            worse = (h1 < np.minimum(h0, 0.0)).any(-1)  # (B, M)
+            h0, grad = group_barrier(poses, fs, d)  # grad (B, M, M, 2): unit vectors from the others
+            c0 = centroids(poses, fs)
+            dc = centroids(poses[..., :2] + beta[..., None] * step, fs) - c0  # (B, M, 2)
+            slope = (grad * dc[:, :, None, :]).sum(-1)  # (B, M, M)
+            off = ~np.eye(fs.n_formations, dtype=bool)[None]
+            worse = (off & (slope < -0.5 * np.maximum(h0, 0.0))).any(-1)  # (B, M): spends over half a margin
             member = fs.onehot.T[None] > 0  # (1, M, N)
             uniform = np.where(member, beta[:, None, :], np.inf).min(-1)  # (B, M)
             beta = np.where(worse[:, fs.group], uniform[:, fs.group], beta)
