@@ -9,8 +9,8 @@ is printed before and after, since these are ratios of wall times on shared core
 
 Ray runs twice: ``ray`` starts (and stops) its own local Ray with ``--workers`` CPUs inside the
 sweep, as ``formctl sweep --backend ray`` does on a laptop (about 4 s of start-up and shut-down on
-this VM); ``ray-cluster`` connects with ``--address`` to a local cluster started once before the
-rounds (``ray start --head --num-cpus W``), as on an existing cluster. With several rounds, the backends run interleaved (serial, local, ray, serial, ...) and the ratios
+this VM); ``ray-cluster`` connects with ``--address`` to a local cluster (``ray start --head --num-cpus W``,
+started before and stopped after the timed run, neither timed), as on an existing cluster. With several rounds, the backends run interleaved (serial, local, ray, serial, ...) and the ratios
 are those of the median wall times, so a burst of load on the shared cores skews one round only.
 """
 
@@ -85,6 +85,11 @@ def _start_cluster(temp: Path, cpus: int) -> str:
     return f"127.0.0.1:{port}"
 
 
+def _stop_cluster() -> None:
+    subprocess.run([sys.executable, "-m", "ray.scripts.scripts", "stop", "--force"], check=False,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--horizon", type=int, default=400)
@@ -103,17 +108,22 @@ def main() -> None:
         n = spec_for(args.horizon, args.episodes).cell_count()
         print(f"cells: {n} ({args.episodes} episodes x {args.horizon} steps each)")
         backends = {"serial": ["--workers", "1"], "local": ["--workers", str(args.workers)]}
-        cluster = None
         if not args.no_ray:
             backends["ray"] = ["--backend", "ray", "--workers", str(args.workers)]
-            cluster = _start_cluster(tmp / "ray", args.workers)
+            cluster = "127.0.0.1:6388"
             backends["ray-cluster"] = ["--backend", "ray", "--address", cluster]
         walls: dict[str, list[float]] = {b: [] for b in backends}
         same = True
         for r in range(args.rounds):
             for b, flags in backends.items():
                 out = tmp / f"{b}{r}"
-                walls[b].append(timed(spec, out, *flags))
+                if b == "ray-cluster":  # started before, stopped after the timed run (not counted)
+                    _start_cluster(tmp / "ray", args.workers)
+                try:
+                    walls[b].append(timed(spec, out, *flags))
+                finally:
+                    if b == "ray-cluster":
+                        _stop_cluster()
                 print(f"round {r}: {b:7s} {walls[b][-1]:6.1f} s   ({cell_seconds(out)}; "
                       f"{_cpu(out) / walls[b][-1]:.2f} CPU s per wall s)")
                 same = same and metrics(out) == metrics(tmp / "serial0")
@@ -126,9 +136,6 @@ def main() -> None:
             print(f"median of {args.rounds}: ray, existing local {args.workers}-CPU cluster (--address) "
                   f"{med['ray-cluster']:.1f} s   ray / local = {med['ray-cluster'] / med['local']:.2f}")
         print(f"identical metrics.json across backends and rounds: {same}")
-        if cluster is not None:
-            subprocess.run([sys.executable, "-m", "ray.scripts.scripts", "stop", "--force"], check=False,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

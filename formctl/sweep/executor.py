@@ -302,7 +302,10 @@ def _run_ray(cells: Sequence[Cell], workers: int | None, address: str | None, ba
         if address is not None:
             ray.init(address=address, log_to_driver=False)
         else:
-            ray.init(num_cpus=workers or default_workers(), include_dashboard=False, log_to_driver=False)
+            # address="local": a new Ray of our own even when a cluster runs on this machine
+            # (without it Ray joins that cluster and refuses num_cpus); join one with --address auto.
+            ray.init(address="local", num_cpus=workers or default_workers(), include_dashboard=False,
+                     log_to_driver=False)
         started = True
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(_call)
