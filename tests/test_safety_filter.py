@@ -340,3 +340,59 @@ def test_projection_qp_matches_daqp_and_detects_infeasibility():
     bad = solve_qp("batched", np.eye(2), np.zeros(2), np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([-0.5, -0.5]),
                    -np.ones(2), np.ones(2))
     assert not bad.found
+
+
+def _qp_kernel_answers(kernel, poses, u, world, params):
+    from formctl.safety.cbf_qp import _kernel_constants, _row_count
+    from formctl.safety.fallback import TOL
+
+    bsz, n = poses.shape[:2]
+    v = np.clip(u[..., 0], -world.v_max, world.v_max)
+    out, status, active = np.empty((bsz, n)), np.empty(bsz, dtype=np.int64), np.empty(bsz, dtype=np.int64)
+    obs, group, counts, ws = _kernel_constants(world, params)
+    p = params
+    kernel(np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]), np.ascontiguousarray(poses[..., 2]),
+           v, obs, group, counts, ws, float(world.dt), p.gamma, world.d_min + p.buffer, world.d_safe + p.buffer,
+           world.d_group + p.buffer, float(world.robot_radius), p.workspace, float(world.v_max), TOL,
+           _row_count(world, p), out, status, active)
+    return out, status, active
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), spread=st.sampled_from([0.05, 0.3, 1.0, 3.0]),
+       params=st.sampled_from([PARAMS, BarrierParams(gamma=1.0, buffer=0.0), BarrierParams(gamma=0.1, workspace=False)]),
+       edge=st.booleans())
+def test_culled_batched_kernel_equals_the_dense_one_bit_for_bit(seed, spread, params, edge):
+    """`central_qp_kernel` forms only the rows the speed box does not imply; its speeds, statuses and
+    active counts equal those of the dense reference that forms every row, bit for bit, also with
+    robots placed exactly on the culling distance (``edge``) and proposals at the speed bound (the
+    kernel clips nothing: it is given clipped proposals, as the filter gives it)."""
+    from formctl.safety._qp_kernels import central_qp_kernel
+    from formctl.safety._qp_reference import central_qp_dense_kernel
+
+    world = build_world([paper_scenario()] + [random_scenario(s) for s in range(7)])
+    rng = np.random.default_rng(seed)
+    poses = world.start.copy()
+    poses[..., :2] += rng.normal(0.0, spread, poses.shape[:2] + (2,))
+    poses[..., 2] = rng.uniform(-np.pi, np.pi, poses.shape[:2])
+    u = rng.choice([-1.5, -1.0, -0.3, 0.0, 0.5, 1.0, 1.5], poses.shape[:2] + (2,)) * world.bounds
+    if edge:  # robots facing a neighbour, an obstacle and a wall at full speed from the culling distance
+        move = world.dt * world.v_max / params.gamma
+        ang = rng.uniform(-np.pi, np.pi, world.batch)
+        rel = rng.choice([-1e-9, 0.0, 1e-9, 2e-9], (3, world.batch))
+        dist = world.d_min + params.buffer + 2.0 * move * (1.0 + rel[0])
+        poses[:, 1, :2] = poses[:, 0, :2] + dist[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+        poses[:, 0, 2], poses[:, 1, 2] = ang, ang + np.pi
+        ob = world.obstacles[:, 0]
+        reach = ob[:, 2] + world.d_safe + params.buffer + move * (1.0 + rel[1])
+        poses[:, 2, :2] = ob[:, :2] + reach[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+        poses[:, 2, 2] = ang + np.pi
+        poses[:, 3, 0] = world.workspace[0] + world.robot_radius + move * (1.0 + rel[2])
+        poses[:, 3, 2] = np.pi
+        u[:, :4, 0] = world.v_max
+    (out, status, active), (out_d, status_d, active_d) = (
+        _qp_kernel_answers(k, poses, u, world, params) for k in (central_qp_kernel, central_qp_dense_kernel))
+    np.testing.assert_array_equal(status, status_d)
+    np.testing.assert_array_equal(active, active_d)
+    ok = status < 2  # the speeds of a failed environment are left to the caller's fallback
+    np.testing.assert_array_equal(out[ok], out_d[ok])

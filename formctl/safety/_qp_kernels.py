@@ -10,15 +10,17 @@ answer is re-checked by the caller (1e-6), so a failure costs a fallback, never 
 
 `central_qp_kernel` runs the whole small-world central filter for every environment in one pass:
 the rows of `formctl.safety._kernels.central_rows_kernel` (same order and arithmetic), the
-pass-through test, the QP over the needed rows, the clip and the re-check of every row.
+pass-through test, the QP over the needed rows, the clip and the re-check of every row. Rows that
+the speed box already implies (a barrier too large for any admissible speed to bring it to its
+decay bound within one step, decided on squared distances before any square root) are never
+formed: they are neither needed nor violated, so the answers are those of the dense kernel
+(`formctl.safety._qp_reference`) bit for bit, at about half its cost in the benchmark worlds.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
-
-from formctl.safety._kernels import _centroids, env_rows
 
 __all__ = ["project_box_rows", "central_qp_kernel"]
 
@@ -206,16 +208,52 @@ def _row_score(lhs, tot, hk, gamma, vmax, tol):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _reaches(dt, gamma, vmax, d_pair, d_group):  # pragma: no cover - compiled
+    """Culling bounds: a row whose barrier exceeds the bound is implied by the speed box ``|v| <= vmax``.
+
+    ``sum |A|`` of a row is at most ``2 dt`` for a robot or formation pair (``dt`` for an obstacle or
+    a workspace side), so ``gamma h >= vmax sum |A|`` (the row is not *needed*, and ``A v >= -gamma h``
+    for every ``|v| <= vmax``) once ``h`` exceeds ``2 dt vmax / gamma`` (``dt vmax / gamma``). Returns
+    the one-term bound on ``h`` (m) and the squared centre distances beyond which a robot pair or a
+    formation pair is culled (m^2); all with a relative margin of 1e-9 against rounding."""
+    move = dt * vmax / gamma
+    r1 = move * (1.0 + 1e-9) + 1e-12
+    r2 = 2.0 * move * (1.0 + 1e-9) + 1e-12
+    return r1, (d_pair + r2) ** 2 * (1.0 + 1e-9), (d_group + r2) ** 2 * (1.0 + 1e-9)
+
+
+@njit(cache=True)
+def _centroids_into(b, x, y, group, counts, cx, cy):  # pragma: no cover - compiled
+    """Formation centroids of environment ``b`` into ``cx, cy (M,)`` (the sums of `_centroids`)."""
+    for k in range(cx.shape[0]):
+        cx[k] = 0.0
+        cy[k] = 0.0
+    for i in range(x.shape[1]):
+        cx[group[i]] += x[b, i]
+        cy[group[i]] += y[b, i]
+    for k in range(cx.shape[0]):
+        cx[k] /= counts[k]
+        cy[k] /= counts[k]
+
+
+@njit(cache=True)
 def _passes(b, x, y, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax, tol,
             c, s, cx, cy):  # pragma: no cover - compiled
-    """Active needed rows of environment ``b`` at its proposal, or -1 if a row is violated: the rows of
-    `env_rows` from their non-zeros only (the same sums: the dense ones only add zeros)."""
+    """Active needed rows of environment ``b`` at its proposal ``v`` (``|v| <= vmax``), or -1 if a row
+    is violated: the rows of `env_rows` from their non-zeros only (the same sums: the dense ones only
+    add zeros), skipping the rows `_reaches` proves implied by the box (neither violated nor needed,
+    hence never active), decided on squared distances before any square root; ``c, s (N,)``: the
+    cosines and sines of the headings, ``cx, cy (M,)``: the formation centroids."""
     n = x.shape[1]
+    r1, far_pair, far_group = _reaches(dt, gamma, vmax, d_pair, d_group)
     act = 0
     for i in range(n):
         for j in range(i + 1, n):
             dx, dy = x[b, i] - x[b, j], y[b, i] - y[b, j]
-            d = np.sqrt(dx * dx + dy * dy)
+            d2 = dx * dx + dy * dy
+            if d2 > far_pair:
+                continue
+            d = np.sqrt(d2)
             inv = 1.0 / max(d, 1e-12)
             gx, gy = dx * inv, dy * inv
             ai, aj = dt * (gx * c[i] + gy * s[i]), -dt * (gx * c[j] + gy * s[j])
@@ -226,7 +264,11 @@ def _passes(b, x, y, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_grou
     for i in range(n):
         for k in range(obs.shape[1]):
             dx, dy = x[b, i] - obs[b, k, 0], y[b, i] - obs[b, k, 1]
-            d = np.sqrt(dx * dx + dy * dy)
+            d2 = dx * dx + dy * dy
+            far = obs[b, k, 2] + d_obs + r1
+            if far > 0.0 and d2 > far * far * (1.0 + 1e-9):
+                continue
+            d = np.sqrt(d2)
             inv = 1.0 / max(d, 1e-12)
             ai = dt * (dx * inv * c[i] + dy * inv * s[i])
             bad, a = _row_score(0.0 + ai * v[b, i], 0.0 + abs(ai), d - obs[b, k, 2] - d_obs, gamma, vmax, tol)
@@ -237,7 +279,10 @@ def _passes(b, x, y, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_grou
     for ga in range(m):
         for gb in range(ga + 1, m):
             dx, dy = cx[ga] - cx[gb], cy[ga] - cy[gb]
-            d = np.sqrt(dx * dx + dy * dy)
+            d2 = dx * dx + dy * dy
+            if d2 > far_group:
+                continue
+            d = np.sqrt(d2)
             inv = 1.0 / max(d, 1e-12)
             gx, gy = dx * inv, dy * inv
             lhs, tot = 0.0, 0.0
@@ -256,9 +301,14 @@ def _passes(b, x, y, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_grou
             act += a
     if use_ws:
         for i in range(n):
+            hs = (x[b, i] - ws[0] - r_ws, ws[1] - r_ws - x[b, i], y[b, i] - ws[2] - r_ws, ws[3] - r_ws - y[b, i])
+            if hs[0] > r1 and hs[1] > r1 and hs[2] > r1 and hs[3] > r1:
+                continue  # the common case: far from every side
             for q in range(4):
+                hk = hs[q]
+                if hk > r1:
+                    continue
                 ai = (dt * c[i], -dt * c[i], dt * s[i], -dt * s[i])[q]
-                hk = (x[b, i] - ws[0] - r_ws, ws[1] - r_ws - x[b, i], y[b, i] - ws[2] - r_ws, ws[3] - r_ws - y[b, i])[q]
                 bad, a = _row_score(0.0 + ai * v[b, i], 0.0 + abs(ai), hk, gamma, vmax, tol)
                 if bad:
                     return -1
@@ -267,12 +317,99 @@ def _passes(b, x, y, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_grou
 
 
 @njit(cache=True)
+def _culled_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
+                 A, h, needed, margin, c, s, cx, cy):  # pragma: no cover - compiled
+    """The rows of `env_rows` that `_passes` does not cull, in the same order and arithmetic, into
+    ``A (R, N)`` (each written row zeroed first), ``h, needed, margin (R,)``; ``c, s (N,)``: every
+    robot's heading cosine and sine. Returns the number of rows written."""
+    n = x.shape[1]
+    nl = obs.shape[1]
+    m = counts.shape[0]
+    r1, far_pair, far_group = _reaches(dt, gamma, vmax, d_pair, d_group)
+    r = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = x[b, i] - x[b, j]
+            dy = y[b, i] - y[b, j]
+            d2 = dx * dx + dy * dy
+            if d2 > far_pair:
+                continue
+            d = np.sqrt(d2)
+            inv = 1.0 / max(d, 1e-12)
+            gx, gy = dx * inv, dy * inv
+            A[r, :] = 0.0
+            A[r, i] = dt * (gx * c[i] + gy * s[i])
+            A[r, j] = -dt * (gx * c[j] + gy * s[j])
+            h[r] = d - d_pair
+            r += 1
+    for i in range(n):
+        for k in range(nl):
+            dx = x[b, i] - obs[b, k, 0]
+            dy = y[b, i] - obs[b, k, 1]
+            d2 = dx * dx + dy * dy
+            far = obs[b, k, 2] + d_obs + r1
+            if far > 0.0 and d2 > far * far * (1.0 + 1e-9):
+                continue
+            d = np.sqrt(d2)
+            inv = 1.0 / max(d, 1e-12)
+            A[r, :] = 0.0
+            A[r, i] = dt * (dx * inv * c[i] + dy * inv * s[i])
+            h[r] = d - obs[b, k, 2] - d_obs
+            r += 1
+    for ga in range(m):
+        for gb in range(ga + 1, m):
+            dx = cx[ga] - cx[gb]
+            dy = cy[ga] - cy[gb]
+            d2 = dx * dx + dy * dy
+            if d2 > far_group:
+                continue
+            d = np.sqrt(d2)
+            inv = 1.0 / max(d, 1e-12)
+            gx, gy = dx * inv, dy * inv
+            A[r, :] = 0.0
+            for i in range(n):
+                if group[i] == ga:
+                    A[r, i] = dt * (gx * c[i] + gy * s[i]) / counts[ga]
+                elif group[i] == gb:
+                    A[r, i] = -dt * (gx * c[i] + gy * s[i]) / counts[gb]
+            h[r] = d - d_group
+            r += 1
+    if use_ws:
+        for i in range(n):
+            hs = (x[b, i] - ws[0] - r_ws, ws[1] - r_ws - x[b, i], y[b, i] - ws[2] - r_ws, ws[3] - r_ws - y[b, i])
+            As = (dt * c[i], -dt * c[i], dt * s[i], -dt * s[i])
+            for q in range(4):
+                if hs[q] > r1:
+                    continue
+                A[r, :] = 0.0
+                A[r, i] = As[q]
+                h[r] = hs[q]
+                r += 1
+    for k in range(r):
+        tot = 0.0
+        lhs = 0.0
+        for i in range(n):
+            tot += abs(A[k, i])
+            lhs += A[k, i] * v[b, i]
+        bk = -gamma * h[k]
+        needed[k] = -vmax * tot < bk
+        margin[k] = lhs - bk
+    return r
+
+
+@njit(cache=True)
 def central_qp_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
                       tol, n_rows, out, status, active):  # pragma: no cover - compiled
     """The central filter of every environment: certified speeds ``out (B, N)``, ``status (B,)``
     (0 pass-through, 1 QP solved and re-checked to ``tol``, 2 failed: the caller falls back) and
-    the active needed rows ``active (B,)`` at ``out``."""
+    the active needed rows ``active (B,)`` at ``out``, for proposals ``|v (B, N)| <= vmax``.
+
+    Rows that `_reaches` proves implied by the speed box (neither needed nor, for any speed in the
+    box, violated) are never formed; the others are exactly those of `env_rows`, in its order, so
+    the answers equal those of `formctl.safety._qp_reference.central_qp_dense_kernel` (every row formed)
+    bit for bit (tests/test_safety_filter.py)."""
     nb, n = x.shape
+    m = counts.shape[0]
     A = np.zeros((n_rows, n))
     h = np.empty(n_rows)
     needed = np.empty(n_rows, dtype=np.bool_)
@@ -281,16 +418,17 @@ def central_qp_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_
     dd = np.empty(n_rows)
     c = np.empty(n)
     s = np.empty(n)
+    cx = np.empty(m)
+    cy = np.empty(m)
     lo = np.full(n, -vmax)
     hi = np.full(n, vmax)
     xs = np.empty(n)
-    m = counts.shape[0]
     for b in range(nb):
         # the common case first: the proposal meets every row (no dense rows needed)
         for i in range(n):
             c[i] = np.cos(th[b, i])
             s[i] = np.sin(th[b, i])
-        cx, cy = _centroids(x[b], y[b], group, counts, m)
+        _centroids_into(b, x, y, group, counts, cx, cy)
         act = _passes(b, x, y, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax, tol,
                       c, s, cx, cy)
         if act >= 0:
@@ -299,45 +437,35 @@ def central_qp_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_
             status[b] = 0
             active[b] = act
             continue
-        A[:, :] = 0.0
-        nr = env_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws, vmax,
-                      A, h, needed, margin, c, s)
-        ok = True
+        nr = _culled_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d_group, r_ws, use_ws,
+                          vmax, A, h, needed, margin, c, s, cx, cy)
+        # a row is violated (the pass test failed): solve over the needed rows
+        nc = 0
         for k in range(nr):
-            if margin[k] < 0.0:
-                ok = False
-                break
-        if ok:
-            for i in range(n):
-                out[b, i] = v[b, i]
-            status[b] = 0
-        else:
-            nc = 0
-            for k in range(nr):
-                if needed[k]:
-                    for i in range(n):
-                        C[nc, i] = A[k, i]
-                    dd[nc] = -gamma * h[k]
-                    nc += 1
-            status[b] = 2
-            if project_box_rows(v[b], C, dd, nc, lo, hi, xs):
+            if needed[k]:
                 for i in range(n):
-                    xs[i] = min(max(xs[i], -vmax), vmax)
-                good = True
-                for k in range(nr):
-                    lhs = 0.0
-                    for i in range(n):
-                        lhs += A[k, i] * xs[i]
-                    margin[k] = lhs + gamma * h[k]
-                    if margin[k] < -tol:
-                        good = False
-                if good:
-                    for i in range(n):
-                        out[b, i] = xs[i]
-                    status[b] = 1
-            if status[b] == 2:
-                active[b] = 0
-                continue
+                    C[nc, i] = A[k, i]
+                dd[nc] = -gamma * h[k]
+                nc += 1
+        status[b] = 2
+        if project_box_rows(v[b], C, dd, nc, lo, hi, xs):
+            for i in range(n):
+                xs[i] = min(max(xs[i], -vmax), vmax)
+            good = True
+            for k in range(nr):
+                lhs = 0.0
+                for i in range(n):
+                    lhs += A[k, i] * xs[i]
+                margin[k] = lhs + gamma * h[k]
+                if margin[k] < -tol:
+                    good = False
+            if good:
+                for i in range(n):
+                    out[b, i] = xs[i]
+                status[b] = 1
+        if status[b] == 2:
+            active[b] = 0
+            continue
         cnt = 0
         for k in range(nr):
             if needed[k] and abs(margin[k]) <= tol:
