@@ -396,3 +396,27 @@ def test_culled_batched_kernel_equals_the_dense_one_bit_for_bit(seed, spread, pa
     np.testing.assert_array_equal(active, active_d)
     ok = status < 2  # the speeds of a failed environment are left to the caller's fallback
     np.testing.assert_array_equal(out[ok], out_d[ok])
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 12), r=st.integers(0, 20), scale=st.sampled_from([1e-3, 1.0, 10.0]))
+def test_projection_qp_equals_its_dense_form_bit_for_bit(seed, n, r, scale):
+    """`project_box_rows` scores a box constraint from its one non-zero; the dense form (every normal a
+    full vector) gives the same flag and point, bit for bit, also with zero and parallel rows."""
+    from formctl.safety._qp_kernels import project_box_rows
+    from formctl.safety._qp_reference import project_box_rows_dense
+
+    rng = np.random.default_rng(seed)
+    C = rng.normal(size=(r, n)) * scale
+    if r > 2:
+        C[-1] = 2.0 * C[0]  # a parallel row
+    if r > 1 and seed % 3 == 0:
+        C[1] = 0.0  # a zero row
+    d = rng.normal(size=r) * rng.choice([0.01, 0.3, 3.0])
+    v = rng.normal(size=n) * 2.0
+    lo, hi = np.full(n, -1.4), np.full(n, 1.4)
+    x, x_d = np.empty(n), np.empty(n)
+    found = project_box_rows(v, C, d, r, lo, hi, x)
+    assert found == project_box_rows_dense(v, C, d, r, lo, hi, x_d)
+    if found:
+        np.testing.assert_array_equal(x, x_d)

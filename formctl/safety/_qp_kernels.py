@@ -97,17 +97,25 @@ def project_box_rows(v, C, d, nc, lo, hi, x):  # pragma: no cover - compiled
     Returns True when the method ended with no constraint violated by more than ~1e-12 relative to
     its normal (the caller re-checks), False when it proved the problem infeasible or gave up."""
     n = v.shape[0]
+    return _project_box_rows(v, C, d, nc, lo, hi, x, np.empty((n, n)), np.empty((n, n)), np.empty(n + 1),
+                             np.empty(5 * n), np.empty(n, dtype=np.int64), np.empty(nc + 2 * n, dtype=np.bool_))
+
+
+@njit(cache=True)
+def _project_box_rows(v, C, d, nc, lo, hi, x, Q, R, u, work, act, in_act):  # pragma: no cover - compiled
+    """`project_box_rows` in caller-owned scratch: ``Q, R (n, n)``, ``u (n + 1,)``, ``work (5 n,)``,
+    ``act (n,)`` int and ``in_act (>= nc + 2 n,)`` bool, all (re)initialised here."""
+    n = v.shape[0]
     total = nc + 2 * n
-    Q = np.zeros((n, n))
-    R = np.zeros((n, n))
-    act = np.empty(n, dtype=np.int64)
-    u = np.zeros(n + 1)
-    w = np.empty(n)
-    npv = np.empty(n)
-    z = np.empty(n)
-    r = np.empty(n)
-    d1 = np.empty(n)
-    in_act = np.zeros(total, dtype=np.bool_)
+    Q[:, :] = 0.0
+    R[:, :] = 0.0
+    u[:] = 0.0
+    w = work[:n]
+    npv = work[n:2 * n]
+    z = work[2 * n:3 * n]
+    r = work[3 * n:4 * n]
+    d1 = work[4 * n:5 * n]
+    in_act[:total] = False
     for i in range(n):
         x[i] = v[i]
     q = 0
@@ -118,17 +126,21 @@ def project_box_rows(v, C, d, nc, lo, hi, x):  # pragma: no cover - compiled
         for k in range(total):
             if in_act[k]:
                 continue
-            _normal(k, C, nc, n, npv)
-            s = -_rhs(k, d, lo, hi, nc, n)
-            nrm = 0.0
-            for i in range(n):
-                s += npv[i] * x[i]
-                nrm += npv[i] * npv[i]
-            if nrm == 0.0:
-                if s < -1e-12:
-                    return False  # 0 >= d with d > 0: infeasible
-                continue
-            s /= np.sqrt(nrm)
+            if k < nc:
+                s = -d[k]
+                nrm = 0.0
+                for i in range(n):
+                    s += C[k, i] * x[i]
+                    nrm += C[k, i] * C[k, i]
+                if nrm == 0.0:
+                    if s < -1e-12:
+                        return False  # 0 >= d with d > 0: infeasible
+                    continue
+                s /= np.sqrt(nrm)
+            elif k < nc + n:  # x_i >= lo_i: unit normal, the same value as the general sum (it adds zeros)
+                s = -lo[k - nc] + x[k - nc]
+            else:  # -x_i >= -hi_i
+                s = hi[k - nc - n] + -x[k - nc - n]
             if s < worst - 1e-13:
                 worst, p = s, k
         if p < 0:
@@ -423,6 +435,8 @@ def central_qp_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_
     lo = np.full(n, -vmax)
     hi = np.full(n, vmax)
     xs = np.empty(n)
+    Q, R, u, work = np.empty((n, n)), np.empty((n, n)), np.empty(n + 1), np.empty(5 * n)
+    act_set, in_act = np.empty(n, dtype=np.int64), np.empty(n_rows + 2 * n, dtype=np.bool_)
     for b in range(nb):
         # the common case first: the proposal meets every row (no dense rows needed)
         for i in range(n):
@@ -448,7 +462,7 @@ def central_qp_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_
                 dd[nc] = -gamma * h[k]
                 nc += 1
         status[b] = 2
-        if project_box_rows(v[b], C, dd, nc, lo, hi, xs):
+        if _project_box_rows(v[b], C, dd, nc, lo, hi, xs, Q, R, u, work, act_set, in_act):
             for i in range(n):
                 xs[i] = min(max(xs[i], -vmax), vmax)
             good = True
