@@ -206,32 +206,50 @@ def decentral_interval_kernel(x, y, th, v, obs, group, counts, ws, dt, gamma, d_
 
 
 @njit(cache=True)
-def steer_kernel(x, y, th, sign, obs, group, counts, ws, d_pair, d_obs, d_group, r_ws, use_ws, blocked,
+def steer_kernel(P, v_prop, v_out, slowed, obs, group, counts, ws, d_pair, d_obs, d_group, r_ws, use_ws,
                  dt, omega_max, omega):  # pragma: no cover - compiled
-    """For each ``blocked (B, N)`` robot, take the barrier with the smallest value among those whose
-    normal opposes its motion direction ``sign * e(theta)`` and overwrite ``omega (B, N)`` with the
-    rate that turns it, in one step within ``omega_max``, to that barrier's tangent (the one closer
-    to its motion, its right-hand one unless that is more than ~100 degrees off)."""
-    nb, n = x.shape
+    """For each robot the filter slowed by more than ``slowed`` (``|v_out| < |v_prop| - slowed``, m/s;
+    speeds ``(B, N)``) take the barrier with the smallest value among those whose normal opposes its
+    motion direction ``sign(v_prop) e(theta)`` (poses ``P (B, N, 3)``) and overwrite ``omega (B, N)``
+    with the rate that turns it, in one step within ``omega_max``, to that barrier's tangent (the one
+    closer to its motion, its right-hand one unless that is more than ~100 degrees off). Returns the
+    number of robots turned."""
+    nb, n = v_prop.shape
     nl = obs.shape[1]
     m = counts.shape[0]
+    turned = 0
     for b in range(nb):
-        cx, cy = _centroids(x[b], y[b], group, counts, m)
+        some = False
         for i in range(n):
-            if not blocked[b, i]:
+            some = some or abs(v_out[b, i]) < abs(v_prop[b, i]) - slowed
+        if not some:
+            continue  # nothing to turn here: skip the centroids
+        cx = np.zeros(m)
+        cy = np.zeros(m)
+        for i in range(n):
+            cx[group[i]] += P[b, i, 0]
+            cy[group[i]] += P[b, i, 1]
+        for k in range(m):
+            cx[k] /= counts[k]
+            cy[k] /= counts[k]
+        for i in range(n):
+            if not abs(v_out[b, i]) < abs(v_prop[b, i]) - slowed:
                 continue
-            ex, ey = sign[b, i] * np.cos(th[b, i]), sign[b, i] * np.sin(th[b, i])
+            turned += 1
+            sgn = -1.0 if v_prop[b, i] < 0.0 else 1.0
+            xi, yi, th = P[b, i, 0], P[b, i, 1], P[b, i, 2]
+            ex, ey = sgn * np.cos(th), sgn * np.sin(th)
             best = np.inf
             bx, by = 0.0, 0.0
             for j in range(n + nl + m + 4):
                 if j < n:
                     if j == i:
                         continue
-                    dx, dy = x[b, i] - x[b, j], y[b, i] - y[b, j]
+                    dx, dy = xi - P[b, j, 0], yi - P[b, j, 1]
                     off = d_pair
                 elif j < n + nl:
                     k = j - n
-                    dx, dy = x[b, i] - obs[b, k, 0], y[b, i] - obs[b, k, 1]
+                    dx, dy = xi - obs[b, k, 0], yi - obs[b, k, 1]
                     off = obs[b, k, 2] + d_obs
                 elif j < n + nl + m:
                     k = j - n - nl
@@ -244,13 +262,13 @@ def steer_kernel(x, y, th, sign, obs, group, counts, ws, d_pair, d_obs, d_group,
                         continue
                     k = j - n - nl - m
                     if k == 0:
-                        hh, gx, gy = x[b, i] - ws[0] - r_ws, 1.0, 0.0
+                        hh, gx, gy = xi - ws[0] - r_ws, 1.0, 0.0
                     elif k == 1:
-                        hh, gx, gy = ws[1] - r_ws - x[b, i], -1.0, 0.0
+                        hh, gx, gy = ws[1] - r_ws - xi, -1.0, 0.0
                     elif k == 2:
-                        hh, gx, gy = y[b, i] - ws[2] - r_ws, 0.0, 1.0
+                        hh, gx, gy = yi - ws[2] - r_ws, 0.0, 1.0
                     else:
-                        hh, gx, gy = ws[3] - r_ws - y[b, i], 0.0, -1.0
+                        hh, gx, gy = ws[3] - r_ws - yi, 0.0, -1.0
                     if gx * ex + gy * ey < 0.0 and hh < best:
                         best, bx, by = hh, gx, gy
                     continue
@@ -264,6 +282,7 @@ def steer_kernel(x, y, th, sign, obs, group, counts, ws, d_pair, d_obs, d_group,
                 tx, ty = -by, bx  # clockwise of the inward normal: the right-hand tangent
                 if tx * ex + ty * ey < -0.2:
                     tx, ty = -tx, -ty
-                phi = np.arctan2(sign[b, i] * ty, sign[b, i] * tx)
-                err = np.pi - np.mod(np.pi - (phi - th[b, i]), 2.0 * np.pi)
+                phi = np.arctan2(sgn * ty, sgn * tx)
+                err = np.pi - np.mod(np.pi - (phi - th), 2.0 * np.pi)
                 omega[b, i] = min(max(err / dt, -omega_max), omega_max)
+    return turned

@@ -451,19 +451,15 @@ def steer_blocked(
     ndarray, shape (B, N)
         Heading rates, rad/s, within ``omega_max``.
     """
-    blocked = np.abs(v_out) < np.abs(v_prop) - 0.05 * world.v_max
-    if not blocked.any():
-        return omega
-    sign = np.where(v_prop < 0.0, -1.0, 1.0)
     out = np.array(omega, dtype=float, copy=True)
     obs, group, counts, ws = _kernel_constants(world, params)
-    steer_kernel(
-        np.ascontiguousarray(poses[..., 0]), np.ascontiguousarray(poses[..., 1]), np.ascontiguousarray(poses[..., 2]),
-        sign, obs, group, counts, ws, world.d_min + params.buffer, world.d_safe + params.buffer,
-        world.d_group + params.buffer, float(world.robot_radius), params.workspace, blocked, float(world.dt),
-        float(world.omega_max), out,
+    turned = steer_kernel(
+        np.asarray(poses, dtype=float), np.ascontiguousarray(v_prop, dtype=float),
+        np.ascontiguousarray(v_out, dtype=float), 0.05 * world.v_max, obs, group, counts, ws,
+        world.d_min + params.buffer, world.d_safe + params.buffer, world.d_group + params.buffer,
+        float(world.robot_radius), params.workspace, float(world.dt), float(world.omega_max), out,
     )
-    return out
+    return out if turned else omega
 
 
 _PARAM_KEYS = {f.name for f in fields(BarrierParams)}
