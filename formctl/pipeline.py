@@ -402,9 +402,10 @@ class Pipeline:
         rng, plant
             As in `advance` (``rng`` is needed only when the plant draws a disturbance).
         weights : RewardWeights, optional
-            On the fused path (`formctl.fused`: paper law, noise-free unicycle, Kabsch projection or
-            none, nothing else, and ``fused``), the step's metrics are computed in the same compiled
-            pass and returned in ``StepResult.metrics``; elsewhere ignored.
+            On the fused path (`formctl.fused`: paper law, noise-free unicycle, Kabsch, safe-state or
+            no projection, no filter or a formctl CBF filter, nothing else, and ``fused``), the step's
+            metrics are computed in the same compiled pass and returned in ``StepResult.metrics``;
+            elsewhere ignored.
 
         Returns
         -------
