@@ -270,9 +270,10 @@ def advance_kernel(P, u, cth, sth, starts, counts, rx, ry, goals, obs, dt, mode,
             py[i] = P[b, i, 1] + v * sth[b, i] * dt
             out[b, i, 2] = _wrap(P[b, i, 2] + u[b, i, 1] * dt)
         # the Kabsch projection moves every robot a fraction alpha toward its slot, which leaves the fit
-        # (centroids, rotation, slots) unchanged: the metrics below reuse it; the safe-state projection
-        # shortens some steps, so the metrics refit after it
+        # (centroids, rotation, slots) unchanged: the metrics below reuse it; where the safe-state
+        # projection shortened a step, the metrics refit after it (elsewhere it is the Kabsch one)
         _fit(px, py, rx, ry, starts, counts, cx, cy, sx, sy)
+        short = False
         if mode == PROJ_KABSCH:
             for i in range(n):
                 px[i] += alpha * (sx[i] - px[i])
@@ -286,11 +287,12 @@ def advance_kernel(P, u, cth, sth, starts, counts, rx, ry, goals, obs, dt, mode,
                 f = beta[i] * alpha
                 px[i] += f * (sx[i] - px[i])
                 py[i] += f * (sy[i] - py[i])
+                short = short or beta[i] < 1.0
         for i in range(n):
             out[b, i, 0], out[b, i, 1] = px[i], py[i]
         if not metrics:
             continue
-        if mode == PROJ_SAFE:
+        if short:
             _fit(px, py, rx, ry, starts, counts, cx, cy, sx, sy)
         # every per-step metric at the new poses (formctl.metrics.step_metrics)
         pairs, contacts, margin, groups = 0, 0, 0, 0
