@@ -121,10 +121,12 @@ def main() -> None:
         plot(rows, resets, args.plot)
 
 
-def filtered_rollout(batch: int, repeat: int, steps: int = 50) -> None:
+def filtered_rollout(batch: int, repeat: int, steps: int = 50) -> dict[str, float]:
     """Paper guidance at ``batch`` random worlds, same run: unfiltered (Kabsch state projection) on the
     fused path and on the staged numpy path, against the central filter + safe-state projection with
-    DAQP (the default backend) and with ``solver="batched"``; and the safe fraction compiled vs numpy."""
+    DAQP (the default backend) and with ``solver="batched"``, each on the staged path and on the fused
+    one (`formctl.fused`: compiled guidance and advance passes, the filter between them); and the safe
+    fraction compiled vs numpy. Returns the best time of each case, seconds."""
     from formctl.generators import random_scenario
     from formctl.safety.barriers import BarrierParams
     from formctl.safety.projection import safe_step_fraction
@@ -132,7 +134,10 @@ def filtered_rollout(batch: int, repeat: int, steps: int = 50) -> None:
     world = build_world([random_scenario(s % 64) for s in range(batch)])
     filt = dict(filter="central", projection="safe-state")
     cases = {"unfiltered fused": (PipelineSpec(), True), "unfiltered staged": (PipelineSpec(), False),
-             "filtered daqp": (PipelineSpec(**filt), True), "filtered batched": (PipelineSpec(**filt, solver="batched"), True)}
+             "filtered daqp staged": (PipelineSpec(**filt), False),
+             "filtered daqp fused": (PipelineSpec(**filt), True),
+             "filtered batched staged": (PipelineSpec(**filt, solver="batched"), False),
+             "filtered batched fused": (PipelineSpec(**filt, solver="batched"), True)}
     pipes = {}
     for name, (spec, fused) in cases.items():
         pipes[name] = build_pipeline(spec)
@@ -145,11 +150,11 @@ def filtered_rollout(batch: int, repeat: int, steps: int = 50) -> None:
             simulate(world, pipe, horizon=steps, record=False)
             best[name] = min(best[name], time.perf_counter() - t)
     for name, sec in best.items():
-        print(f"rollout B={batch} {name:18s} {sec:.3f} s for {steps} steps "
+        print(f"rollout B={batch} {name:23s} {sec:.3f} s for {steps} steps "
               f"({batch * world.n_robots * steps / sec / 1e6:.2f} M robot-steps/s)", flush=True)
-    for f in ("filtered daqp", "filtered batched"):
-        print(f"{f} / unfiltered staged: {best[f] / best['unfiltered staged']:.2f}x; "
-              f"/ unfiltered fused: {best[f] / best['unfiltered fused']:.2f}x")
+    for f in ("filtered daqp staged", "filtered daqp fused", "filtered batched staged", "filtered batched fused"):
+        print(f"{f:23s} / unfiltered staged: {best[f] / best['unfiltered staged']:5.2f}x; "
+              f"/ unfiltered fused: {best[f] / best['unfiltered fused']:5.2f}x")
     rng = np.random.default_rng(0)
     poses = world.start.copy()
     poses[..., :2] += rng.normal(0.0, 0.3, poses.shape[:2] + (2,))
@@ -164,6 +169,7 @@ def filtered_rollout(batch: int, repeat: int, steps: int = 50) -> None:
         tc.append(min(ts))
     print(f"safe_step_fraction B={batch}: compiled {tc[0] * 1e3:.2f} ms, numpy reference {tc[1] * 1e3:.2f} ms, "
           f"ratio {tc[1] / tc[0]:.1f}x")
+    return best
 
 
 def plot(rows, resets, path: str) -> None:
