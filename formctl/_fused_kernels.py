@@ -237,9 +237,13 @@ def _safe_fractions_env(px, py, stx, sty, obs_b, ws, safe, starts, counts, beta,
         for k in range(nm):
             if k == m:
                 continue
-            h0 = np.sqrt((c0x[m] - c0x[k]) ** 2 + (c0y[m] - c0y[k]) ** 2) - d_group
-            h1 = np.sqrt((c1x[m] - c1x[k]) ** 2 + (c1y[m] - c1y[k]) ** 2) - d_group
-            if h1 < min(h0, 0.0):
+            ex, ey = c0x[m] - c0x[k], c0y[m] - c0y[k]
+            d0 = np.sqrt(ex * ex + ey * ey)
+            if d0 <= 0.0:  # coincident centroids: no direction
+                continue
+            # its centroid's move may spend at most half of the margin toward the other (tangent bound)
+            slope = (ex * (c1x[m] - c0x[m]) + ey * (c1y[m] - c0y[m])) / d0
+            if slope < -0.5 * max(d0 - d_group, 0.0):
                 worse = True
                 break
         if worse:
