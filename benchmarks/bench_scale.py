@@ -13,7 +13,9 @@ of every step; on those inputs, in the same run, it times
 each call the fastest of ``--repeat``, and prints the median and mean per step, the ratio, and the
 fitted exponent of the shipped filter's mean time in N. It also runs the whole episode with each
 filter (success, contacts) and times the planner's reset, culled against dense (``plan_paths(...,
-dense=True)``), for the ``--reset`` formation counts with one obstacle on every quad corner.
+dense=True)``), for the ``--reset`` formation counts with one obstacle on every quad corner, and
+(``--rollout B``, default 1024) `filtered_rollout`: the paper law's rollout with the central filter and
+the safe-state projection, staged and fused, against the unfiltered one in the same run.
 ``--plot PATH`` writes the curves as a PNG. Run it alone on one core::
 
     OMP_NUM_THREADS=1 taskset -c 0 python benchmarks/bench_scale.py [--plot docs/scale.png]
