@@ -32,7 +32,7 @@ from formctl.generators import random_scenario
 from formctl.metrics import RewardWeights, static_counts, step_metrics
 from formctl.pipeline import Pipeline
 from formctl.rl.actions import scale_action
-from formctl.rl.mismatch import Mismatch, MismatchPlant
+from formctl.rl.mismatch import BatchMismatchPlant, Mismatch, MismatchPlant
 from formctl.rl.observations import local_observations, observation_bounds
 from formctl.scenario import ScenarioConfig
 from formctl.world import build_world
@@ -168,13 +168,20 @@ class FormationVecEnv:
         Disturbance/mismatch seed of each environment's first episode.
     goal_radius : float, optional
         Success radius (default: the scenarios'); change it with `set_goal_radius`.
+    dynamics : ndarray, shape (B, 6), optional
+        Per-environment actuator mismatch and disturbance switch (domain randomisation; columns
+        `formctl.rl.mixture.DYNAMICS_FIELDS`), driven by `formctl.rl.mismatch.BatchMismatchPlant`;
+        they replace ``config.mismatch`` and ``config.noise``. `reset` takes the rows of the
+        restarted environments. Default: every environment has the configured dynamics.
     """
 
     def __init__(
-        self, config: EnvConfig, scenarios: Sequence[ScenarioConfig], seeds: Sequence[int], goal_radius: float | None = None
+        self, config: EnvConfig, scenarios: Sequence[ScenarioConfig], seeds: Sequence[int], goal_radius: float | None = None,
+        dynamics: np.ndarray | None = None,
     ) -> None:
         if len(scenarios) != len(seeds) or not scenarios:
             raise ConfigError("FormationVecEnv: need one seed per scenario and at least one scenario")
+        self.dynamics = None if dynamics is None else self._rows(dynamics, len(scenarios))
         self.config = config
         self.pipeline = make_pipeline(config)
         self.weights = config.weights()
@@ -211,11 +218,29 @@ class FormationVecEnv:
         """Current observations ``(B, N, 18)`` float32."""
         return local_observations(self.poses, self.world)
 
-    def reset(self, index: Sequence[int], scenarios: Sequence[ScenarioConfig], seeds: Sequence[int]) -> np.ndarray:
-        """Start new episodes in environments ``index`` and return all observations ``(B, N, 18)``."""
+    @staticmethod
+    def _rows(dynamics: np.ndarray, n: int) -> np.ndarray:
+        d = np.array(dynamics, dtype=float)
+        if d.shape != (n, 6) or not np.isfinite(d).all():
+            raise ConfigError(f"dynamics: expected finite rows of shape ({n}, 6), got {d.shape}")
+        return d
+
+    def reset(
+        self, index: Sequence[int], scenarios: Sequence[ScenarioConfig], seeds: Sequence[int],
+        dynamics: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Start new episodes in environments ``index`` and return all observations ``(B, N, 18)``.
+
+        ``dynamics`` ``(len(index), 6)`` gives the new episodes' rows when the environment was
+        built with per-environment dynamics (required then, refused otherwise).
+        """
         index = [int(i) for i in index]
         if not index:
             return self.observe()
+        if (dynamics is None) != (self.dynamics is None):
+            raise ConfigError("reset: give dynamics rows exactly when the environment was built with dynamics")
+        if dynamics is not None:
+            self.dynamics[index] = self._rows(dynamics, len(index))
         new = build_world(list(scenarios))
         w = self.world
         if new.obstacles.shape[1:] != w.obstacles.shape[1:] or new.n_robots != w.n_robots:
@@ -244,8 +269,10 @@ class FormationVecEnv:
             raise StateError(f"action: expected shape {self.poses.shape[:2] + (2,)}, got {action.shape}")
         check_finite(action, "action")
         world = self.world
+        plant = None if self.dynamics is None else BatchMismatchPlant(self.dynamics)
         res = self.pipeline.step(
-            self.poses, world, self.gstate, self.rngs, residual=scale_action(action, world, self.config.residual_scale)
+            self.poses, world, self.gstate, self.rngs, residual=scale_action(action, world, self.config.residual_scale),
+            plant=plant,
         )
         nxt, self.gstate = res.poses, res.guidance_state
         sm = step_metrics(nxt, res.record.controls, world, self.weights)
@@ -280,6 +307,7 @@ class FormationVecEnv:
             "names": list(self.world.names), "goal_radius": float(self.world.goal_radius), "poses": self.poses.copy(),
             "k": self.k.copy(), "ep_reward": self.ep_reward.copy(), "ep_collisions": self.ep_collisions.copy(),
             "ep_err": self.ep_err.copy(), "rngs": [g.bit_generator.state for g in self.rngs],
+            **({} if self.dynamics is None else {"dynamics": self.dynamics.copy()}),
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -295,6 +323,10 @@ class FormationVecEnv:
         self.ep_err = np.asarray(state["ep_err"], float).copy()
         for g, s in zip(self.rngs, state["rngs"]):
             g.bit_generator.state = s
+        if (state.get("dynamics") is None) != (self.dynamics is None):
+            raise StateError("set_state: the saved state and this environment differ in per-environment dynamics")
+        if self.dynamics is not None:
+            self.dynamics = self._rows(state["dynamics"], self.num_envs)
         self.gstate = self.pipeline.guidance.reset(self.world, self.poses)
         saved = state.get("guidance_state")
         if saved is not None and self.gstate is not None:

@@ -11,14 +11,14 @@ disturbance added afterwards when given. Velocities are then clipped to the inpu
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from formctl.dynamics import OMEGA, GaussianDisturbance, V, clip_controls, unicycle_step, wrap_angle
 from formctl.errors import ConfigError
 
-__all__ = ["Mismatch", "MismatchPlant", "parse_mismatch"]
+__all__ = ["Mismatch", "MismatchPlant", "BatchMismatchPlant", "parse_mismatch"]
 
 
 @dataclass(frozen=True)
@@ -117,4 +117,47 @@ class MismatchPlant:
         if self.disturbance is not None:
             nxt += self.disturbance.sample(rng, poses.shape)
             nxt[..., 2] = wrap_angle(nxt[..., 2])
+        return nxt
+
+
+@dataclass(frozen=True)
+class BatchMismatchPlant:
+    """A `MismatchPlant` whose mismatch and disturbance differ per environment (domain randomisation).
+
+    Environment ``b`` is driven exactly as ``MismatchPlant(Mismatch(*dynamics[b, :5]),
+    GaussianDisturbance() if dynamics[b, 5] else None)`` would drive it alone: it draws its
+    slip (when its slip bound is > 0) and then its disturbance (when on) from its own generator,
+    so its stream depends neither on the batch it runs in nor on the other environments.
+
+    Parameters
+    ----------
+    dynamics : ndarray, shape (B, 6)
+        Per environment: ``gain_v, gain_omega`` (-), ``bias_v`` (m/s), ``bias_omega`` (rad/s),
+        ``slip`` (fraction) and ``noise`` (1 = the disturbance is on), see
+        `formctl.rl.mixture.DYNAMICS_FIELDS`.
+    disturbance : GaussianDisturbance
+        The disturbance of the environments whose ``noise`` is on.
+    """
+
+    dynamics: np.ndarray
+    disturbance: GaussianDisturbance = field(default_factory=GaussianDisturbance)
+
+    def step(self, poses: np.ndarray, controls: np.ndarray, world, rng) -> np.ndarray:  # noqa: ANN001
+        """Next poses ``(B, N, 3)``; ``rng`` is one generator per environment."""
+        d = np.asarray(self.dynamics, float)
+        if d.shape != (poses.shape[0], 6):
+            raise ConfigError(f"BatchMismatchPlant: dynamics must be (B, 6) = ({poses.shape[0]}, 6), got {d.shape}")
+        u = np.array(controls, dtype=float)
+        u[..., V] = d[:, 0, None] * u[..., V] + d[:, 2, None]
+        u[..., OMEGA] = d[:, 1, None] * u[..., OMEGA] + d[:, 3, None]
+        rngs = [rng] * poses.shape[0] if isinstance(rng, np.random.Generator) else list(rng)
+        slip = [b for b in range(poses.shape[0]) if d[b, 4] > 0]
+        for b in slip:
+            u[b, :, V] *= 1.0 - d[b, 4] * rngs[b].random(u.shape[1])
+        u = clip_controls(u, world.v_max, world.omega_max)
+        nxt = unicycle_step(poses, u, world.dt)
+        for b in range(poses.shape[0]):
+            if d[b, 5]:
+                nxt[b] += self.disturbance.sample([rngs[b]], poses[b : b + 1].shape)[0]
+                nxt[b, :, 2] = wrap_angle(nxt[b, :, 2])
         return nxt
