@@ -17,7 +17,9 @@ RUN_FILES = ("checkpoint.pt", "log.jsonl", "eval.jsonl", "config.json", "best.pt
 FREE_KEYS = ("episodes", "curriculum_fraction", "max_minutes")
 #: The flag behind each configuration key, for messages.
 FLAGS = {"num_envs": "--batch", "algo.algo": "--algo", "algo.hidden": "--hidden", "seed": "--seed",
-         "algo.warmup": "--warmup", "env.guidance": "--guidance", "env.filter": "--filter"}
+         "algo.warmup": "--warmup", "env.guidance": "--guidance", "env.filter": "--filter", "scenarios": "--scenarios",
+         "eval_scenarios": "--eval-scenarios", "randomize_mismatch": "--randomize-mismatch",
+         "randomize_noise": "--randomize-noise", "phase_in": "--no-phase-in"}
 _DEFAULTS: dict[str, object] = {}
 
 
@@ -44,6 +46,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--minutes", type=float, default=None, help="stop (resumably) after this much wall time")
     p.add_argument("--no-buffer", action="store_true", help="leave the replay buffer out of checkpoints")
     p.add_argument("--horizon", type=positive_int, default=None, help="steps per training episode (default: the scenario's)")
+    p.add_argument("--scenarios", default="random", metavar="SPEC",
+                   help="training scenario sources with weights (shares of --batch), e.g. "
+                        "random=0.4,family:ring=0.1,family:gap; 'mixture' = random 0.4 + every family (docs/rl.md)")
+    p.add_argument("--no-phase-in", action="store_true",
+                   help="step every source from the start (default: sources after the first are phased in over the "
+                        "curriculum)")
+    p.add_argument("--randomize-mismatch", type=float, default=0.0, metavar="R",
+                   help="per-episode actuator mismatch: gains in [1-R, 1+R], biases and slip scaled by R; 0 is off")
+    p.add_argument("--randomize-noise", type=float, default=0.0, metavar="P",
+                   help="probability that a training episode has the disturbance; 0 is off")
+    p.add_argument("--eval-scenarios", default="random", metavar="SPEC",
+                   help="sources of the periodic evaluation, comma-separated ('train': the training sources); "
+                        "best.pt is selected on their mean success")
     p.add_argument("--seeds", type=seed_int, nargs="+", default=None, metavar="S",
                    help="train these seeds in parallel, each in OUT/seed_<S>/ (resumable), then evaluate them together")
     p.add_argument("--test-episodes", type=int, default=20,
@@ -65,6 +80,15 @@ def _flat(d: dict, prefix: str = "") -> dict[str, object]:
 
 def _settings(cfg) -> dict:  # noqa: ANN001 - TrainConfig
     return {k: v for k, v in cfg.as_dict().items() if k not in FREE_KEYS}
+
+
+def _fingerprint(cfg) -> str:  # noqa: ANN001 - TrainConfig
+    """The run folder's scenario entry: ``random-training``, or the mixture's sources."""
+    from formctl.rl.mixture import describe_mixture
+
+    if [s for s, _ in cfg.scenarios] == ["random"]:
+        return "random-training"
+    return f"mixture-training:{describe_mixture(cfg.scenarios)}"
 
 
 def _changed_flags(args: argparse.Namespace, saved) -> list[str]:  # noqa: ANN001 - TrainConfig
@@ -99,7 +123,7 @@ def _resume(args: argparse.Namespace):  # noqa: ANN202 - (TrainConfig, Path)
         raise ConfigError(f"--resume: the run in {out} was started with other settings ({'; '.join(changed)}); drop "
                           "those flags to continue it, or start a new run with --out")
     if (out / MANIFEST).exists():
-        RunFolder(out, "train", _settings(saved), "random-training", RUN_FILES, flag="--resume")
+        RunFolder(out, "train", _settings(saved), _fingerprint(saved), RUN_FILES, flag="--resume")
     episodes = args.episodes if args.episodes != _DEFAULTS.get("episodes") else saved.episodes
     return TrainConfig.from_dict({**saved.as_dict(), "episodes": episodes}), out
 
@@ -137,7 +161,9 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - TrainConfig (imported l
     return TrainConfig(
         algo=algo, env=env, episodes=args.episodes, num_envs=args.batch, seed=args.seed, eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every, save_buffer=not args.no_buffer,
-        max_minutes=args.minutes,
+        max_minutes=args.minutes, scenarios=args.scenarios, phase_in=not args.no_phase_in,
+        randomize_mismatch=args.randomize_mismatch, randomize_noise=args.randomize_noise,
+        eval_scenarios=args.eval_scenarios,
     )
 
 
@@ -155,7 +181,7 @@ def main(args: argparse.Namespace) -> int:
     else:
         cfg = _config(args)
         out = check_out_path(args.out)
-        folder = RunFolder(out, "train", _settings(cfg), "random-training", RUN_FILES, overwrite=args.overwrite)
+        folder = RunFolder(out, "train", _settings(cfg), _fingerprint(cfg), RUN_FILES, overwrite=args.overwrite)
         if folder.resumed:
             if (out / "checkpoint.pt").exists():
                 raise ConfigError(f"--out: {out} already holds this training run; continue it with --resume {out}")
