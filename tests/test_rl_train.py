@@ -34,9 +34,14 @@ class Killed(Exception):
     pass
 
 
-@pytest.mark.parametrize("algo", ["td3", "ddpg"])
-def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, algo):
-    cfg = tiny(algo)
+#: A mixture of three sources (sub-batches 2, 1, 1), phased in, with per-episode randomised dynamics.
+MIXTURE = dict(num_envs=4, scenarios="random=2,family:swap,family:gap", randomize_mismatch=0.2, randomize_noise=0.5,
+               eval_scenarios="train")
+
+
+@pytest.mark.parametrize("algo, mixture", [("td3", False), ("ddpg", False), ("td3", True), ("ddpg", True)])
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, algo, mixture):
+    cfg = tiny(algo, **(MIXTURE if mixture else {}))
     full = tmp_path / "full"
     train(cfg, full, progress=False)
 
@@ -53,7 +58,13 @@ def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, algo):
     train(None, cut, resume=True, progress=False)
 
     a, b = load_checkpoint_file(full / "checkpoint.pt"), load_checkpoint_file(cut / "checkpoint.pt")
-    assert a["counters"]["env_steps"] == b["counters"]["env_steps"]
+    assert a["counters"] == {**b["counters"], "wall": a["counters"]["wall"]}
+    for ea, eb in zip(a["envs"], b["envs"], strict=True):  # every sub-environment, exactly
+        for key in ("poses", "k", "ep_reward", "goals", "obstacles") + (("dynamics",) if mixture else ()):
+            assert torch.equal(ea[key], eb[key]), key
+        assert ea["rngs"] == eb["rngs"]
+    if mixture:
+        assert {r["source"] for r in _lines(full / "log.jsonl")} == {"random", "family:swap", "family:gap"}
     for key in ("actor", "critics", "actor_target", "critics_target"):
         for name, t in a["agent"][key].items():
             assert torch.equal(t, b["agent"][key][name]), (key, name)
