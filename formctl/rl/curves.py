@@ -45,8 +45,8 @@ def _moving(values: list[float], window: int) -> np.ndarray:
 def plot_learning_curve(run: Path, window: int = 50) -> Path:
     """Write ``learning_curve.png``: average reward and success rate (moving average) and the evaluations.
 
-    A mixture run (log lines with a ``source``) also gets one thin training-success line per
-    source, and an evaluation over several sources one dashed line per source.
+    A mixture run (log lines with a ``source``, or evaluations over several sources) gets a third
+    panel: the success of every source, in training (moving average) and in evaluation.
 
     Parameters
     ----------
@@ -61,30 +61,41 @@ def plot_learning_curve(run: Path, window: int = 50) -> Path:
     import matplotlib.pyplot as plt
 
     log, ev = read_jsonl(run / "log.jsonl"), read_jsonl(run / "eval.jsonl")
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    sources = list(dict.fromkeys([r["source"] for r in log if "source" in r] + list(ev[0].get("sources", {}) if ev else [])))
+    if len(sources) > 1:
+        fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4))
+    else:
+        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     if log:
         ep = np.array([r["episode"] for r in log])
         w = max(1, min(window, len(log)))
         ax1.plot(ep[w - 1 :], _moving([r["reward"] for r in log], w), label=f"training (mean of {w})")
         ax2.plot(ep[w - 1 :], 100 * _moving([float(r["success"]) for r in log], w),
                  label=f"training, curriculum r_g (mean of {w})")
-        sources = list(dict.fromkeys(r["source"] for r in log if "source" in r))
-        for src in sources if len(sources) > 1 else ():
-            rows = [r for r in log if r.get("source") == src]
-            ws = max(1, min(window, len(rows)))
-            ax2.plot([r["episode"] for r in rows][ws - 1 :], 100 * _moving([float(r["success"]) for r in rows], ws),
-                     lw=0.7, alpha=0.7, label=f"training, {src}")
     if ev:
         ax1.plot([r["episode"] for r in ev], [r["mean_reward"] for r in ev], "o-", label="evaluation")
         mean = " (mean over sources)" if "sources" in ev[0] else ""
         ax2.plot([r["episode"] for r in ev], [100 * r["success_rate"] for r in ev], "o-",
                  label=f"evaluation, r_g = 0.18 m{mean}")
-        for src in ev[0].get("sources", {}):
-            ax2.plot([r["episode"] for r in ev], [100 * r["sources"][src]["success_rate"] for r in ev], "--", lw=0.8,
-                     label=f"evaluation, {src}")
+    axes = [ax1, ax2]
+    if len(sources) > 1:  # one colour per source: training (line, moving average) and evaluation (markers)
+        axes.append(ax3)
+        for k, src in enumerate(sources):
+            colour = f"C{k % 10}"
+            rows = [r for r in log if r.get("source") == src]
+            if rows:
+                ws = max(1, min(window, len(rows) // 5))  # a curve even for a source of few episodes
+                ax3.plot([r["episode"] for r in rows][ws - 1 :], 100 * _moving([float(r["success"]) for r in rows], ws),
+                         color=colour, lw=0.8, label=f"{src} (training)")
+            points = [(r["episode"], r["sources"][src]["success_rate"]) for r in ev if src in r.get("sources", {})]
+            if points:
+                ax3.plot(*zip(*[(e, 100 * v) for e, v in points]), "o--", color=colour, ms=4, lw=0.8,
+                         label=f"{src} (evaluation)")
+        ax3.set(xlabel="episode", ylabel="success %", title=f"Success by source (training: mean of <= {window})",
+                ylim=(-2, 102))
     ax1.set(xlabel="episode", ylabel="average episode reward", title="Average reward")
     ax2.set(xlabel="episode", ylabel="success %", title="Success rate", ylim=(-2, 102))
-    for ax in (ax1, ax2):
+    for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6 if len(ax.lines) > 4 else 8)
     fig.tight_layout()
