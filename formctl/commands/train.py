@@ -50,8 +50,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="training scenario sources with weights (shares of --batch), e.g. "
                         "random=0.4,family:ring=0.1,family:gap; 'mixture' = random 0.4 + every family (docs/rl.md)")
     p.add_argument("--no-phase-in", action="store_true",
-                   help="step every source from the start (default: sources after the first are phased in over the "
-                        "curriculum)")
+                   help="step every source from the start, instead of phasing in the sources after the first over "
+                        "the curriculum")
     p.add_argument("--randomize-mismatch", type=float, default=0.0, metavar="R",
                    help="per-episode actuator mismatch: gains in [1-R, 1+R], biases and slip scaled by R; 0 is off")
     p.add_argument("--randomize-noise", type=float, default=0.0, metavar="P",
