@@ -113,3 +113,62 @@ def test_exploration_noise_statistics():
     assert abs(lag1 - 0.85) < 0.03
     ou.reset(np.arange(4000) < 10)
     assert np.all(ou.x[:10] == 0)
+
+
+def _reference_update(agent, opts, batch, g, k):
+    """The textbook TD3 step, written plainly (default Adam, one lerp per parameter, full backward)."""
+    cfg = agent.cfg
+    with torch.no_grad():
+        a2 = agent.actor_target(batch.next_obs)
+        eps = torch.randn(a2.shape, generator=g) * cfg.target_noise
+        a2 = (a2 + eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)).clamp(-1.0, 1.0)
+        y = batch.rew + cfg.gamma * (1.0 - batch.done) * agent.critics_target(batch.next_obs, a2).min(0).values
+    loss = ((agent.critics(batch.obs, batch.act) - y) ** 2).mean(1).sum()
+    opts[1].zero_grad()
+    loss.backward()
+    opts[1].step()
+    if k % cfg.policy_delay == 0:
+        aloss = -agent.critics.first(batch.obs, agent.actor(batch.obs)).mean()
+        opts[0].zero_grad()
+        aloss.backward()
+        opts[0].step()
+        with torch.no_grad():
+            for tgt, src in ((agent.actor_target, agent.actor), (agent.critics_target, agent.critics)):
+                for tp, p in zip(tgt.parameters(), src.parameters()):
+                    tp.lerp_(p, cfg.tau)
+
+
+def test_the_fast_update_matches_the_textbook_td3_step():
+    torch.manual_seed(0)
+    fast = Agent(AlgoConfig(hidden=(16, 16)))
+    ref = Agent(AlgoConfig(hidden=(16, 16)))
+    ref.load_state_dict(fast.state_dict())
+    opts = (torch.optim.Adam(ref.actor.parameters(), lr=ref.cfg.actor_lr, foreach=False),
+            torch.optim.Adam(ref.critics.parameters(), lr=ref.cfg.critic_lr, foreach=False))
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    for k in range(1, 7):
+        update(fast, _batch(seed=k), g1)
+        _reference_update(ref, opts, _batch(seed=k), g2, k)
+    for (name, p), q in zip(fast.named_parameters(), ref.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_an_optimiser_state_from_the_single_tensor_adam_still_loads():
+    # Checkpoints written before the fused optimiser hold default-Adam state dicts (fused None).
+    torch.manual_seed(0)
+    old = Agent(AlgoConfig(hidden=(16, 16)))
+    old.actor_opt = torch.optim.Adam(old.actor.parameters(), lr=old.cfg.actor_lr)
+    old.critic_opt = torch.optim.Adam(old.critics.parameters(), lr=old.cfg.critic_lr)
+    g = torch.Generator().manual_seed(0)
+    for k in range(4):
+        update(old, _batch(seed=k), g)
+    state = old.training_state()
+    assert state["critic_opt"]["param_groups"][0]["fused"] is None
+    new = Agent(AlgoConfig(hidden=(16, 16)))
+    new.load_training_state(state)
+    assert new.critic_opt.param_groups[0]["fused"] or new.critic_opt.param_groups[0]["foreach"]
+    saved = state["critic_opt"]["state"][0]
+    loaded = new.critic_opt.state[next(new.critics.parameters())]
+    assert torch.equal(loaded["exp_avg"], saved["exp_avg"]) and float(loaded["step"]) == 4
+    update(new, _batch(seed=9), g)  # the fused kernel accepts the loaded state
+    assert float(loaded["step"]) == 5 and new.n_updates == 5

@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from formctl.errors import ConfigError
@@ -124,7 +125,7 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))  # on the Linear's fresh output, which its backward does not need
     return nn.Sequential(*layers)
 
 
@@ -167,6 +168,41 @@ class Critics(nn.Module):
         return self.qs[0](torch.cat([obs * self.obs_scale, act], dim=-1)).squeeze(-1)
 
 
+def _adam_impl() -> dict[str, bool]:
+    """The fastest Adam implementation this torch build has on CPU: fused (torch >= 2.4), else foreach."""
+    probe = nn.Parameter(torch.zeros(1))
+    try:
+        torch.optim.Adam([probe], fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return {"fused": False, "foreach": True}
+    return {"fused": True, "foreach": False}
+
+
+_ADAM_IMPL = _adam_impl()
+
+
+def _adam(params: Any, lr: float) -> torch.optim.Adam:
+    """Adam with the fused (else foreach) multi-tensor kernel: one call updates every parameter."""
+    return torch.optim.Adam(params, lr=lr, **_ADAM_IMPL)
+
+
+def _load_adam_state(opt: torch.optim.Adam, state: dict[str, Any]) -> None:
+    """Load an Adam state dict, keeping this build's implementation (fused or foreach).
+
+    ``load_state_dict`` copies the saved ``fused``/``foreach`` flags into the parameter groups;
+    checkpoints written before the fused optimiser say ``None`` there (the single-tensor loop),
+    so the flags are set back, and the step counters made float32 tensors as the fused kernel
+    requires. The moments are the same in every implementation, so old checkpoints resume.
+    """
+    opt.load_state_dict(state)
+    for group in opt.param_groups:
+        group.update(_ADAM_IMPL)
+        for p in group["params"]:
+            st = opt.state.get(p)
+            if st and "step" in st:
+                st["step"] = torch.as_tensor(st["step"], dtype=torch.float32, device=p.device).clone()
+
+
 class Agent(nn.Module):
     """Networks, their targets and optimisers (everything `update` changes)."""
 
@@ -181,9 +217,13 @@ class Agent(nn.Module):
         self.critics_target.load_state_dict(self.critics.state_dict())
         for p in (*self.actor_target.parameters(), *self.critics_target.parameters()):
             p.requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=cfg.critic_lr)
+        self.actor_opt = _adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_opt = _adam(self.critics.parameters(), cfg.critic_lr)
         self.n_updates = 0
+        self._actor_params = list(self.actor.parameters())
+        # Every target parameter and its source, in one list each: one `_foreach_lerp_` call.
+        self._targets = [*self.actor_target.parameters(), *self.critics_target.parameters()]
+        self._sources = [*self.actor.parameters(), *self.critics.parameters()]
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -205,8 +245,8 @@ class Agent(nn.Module):
         self.critics.load_state_dict(state["critics"])
         self.actor_target.load_state_dict(state["actor_target"])
         self.critics_target.load_state_dict(state["critics_target"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
+        for opt, key in ((self.actor_opt, "actor_opt"), (self.critic_opt, "critic_opt")):
+            _load_adam_state(opt, state[key])
         self.n_updates = int(state["n_updates"])
 
 
@@ -275,17 +315,15 @@ class ReplayBuffer:
         self.pos, self.size = int(state["pos"]), n
 
 
-def _soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for tp, sp in zip(target.parameters(), source.parameters()):
-            tp.lerp_(sp, tau)
-
-
 def update(agent: Agent, batch: Batch, generator: torch.Generator) -> tuple[float, float | None]:
     """One TD3/DDPG update: critics every call, actor and targets every ``policy_delay`` calls.
 
     ``y = r + gamma (1 - d) min_j Q'_j(o', clip(pi'(o') + clip(eps, -c, c), -1, 1))``,
-    ``eps ~ N(0, target_noise^2)`` (zero for DDPG, and the min is over one critic).
+    ``eps ~ N(0, target_noise^2)`` (zero for DDPG, and the min is over one critic). The critic
+    loss is the sum over the critics of their mean squared TD errors; the actor ascends
+    ``Q_1(o, pi(o))`` (minus ``action_l2 mean(a^2)``), its backward pass restricted to the actor's
+    parameters (the critics' weight gradients are neither computed nor kept); the targets move by
+    ``tau`` with one ``torch._foreach_lerp_`` over all of them (actor and critics together).
 
     Returns
     -------
@@ -296,29 +334,30 @@ def update(agent: Agent, batch: Batch, generator: torch.Generator) -> tuple[floa
     with torch.no_grad():
         a2 = agent.actor_target(batch.next_obs)
         if cfg.target_noise > 0:
-            eps = torch.randn(a2.shape, generator=generator) * cfg.target_noise
-            a2 = (a2 + eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)).clamp(-1.0, 1.0)
-        q2 = agent.critics_target(batch.next_obs, a2).min(0).values
-        y = batch.rew + cfg.gamma * (1.0 - batch.done) * q2
+            eps = torch.randn(a2.shape, generator=generator).mul_(cfg.target_noise)
+            a2 = a2.add_(eps.clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)).clamp_(-1.0, 1.0)
+        q2 = agent.critics_target(batch.next_obs, a2)
+        q2 = q2[0] if len(q2) == 1 else torch.minimum(q2[0], q2[1])
+        y = torch.addcmul(batch.rew, (1.0 - batch.done).mul_(cfg.gamma), q2)
     q = agent.critics(batch.obs, batch.act)
-    critic_loss = ((q - y) ** 2).mean(1).sum()
+    critic_loss = F.mse_loss(q, y.expand_as(q), reduction="sum") / y.shape[0]
     agent.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
     agent.critic_opt.step()
     agent.n_updates += 1
     actor_loss = None
-    if agent.n_updates % cfg.policy_delay == 0 and agent.n_updates > cfg.actor_warmup:
-        a = agent.actor(batch.obs)
-        loss = -agent.critics.first(batch.obs, a).mean()
-        if cfg.action_l2 > 0:
-            loss = loss + cfg.action_l2 * (a**2).mean()
-        agent.actor_opt.zero_grad(set_to_none=True)
-        loss.backward()  # also fills critic grads; the next critic update clears them before its backward
-        agent.actor_opt.step()
-        actor_loss = loss.item()
     if agent.n_updates % cfg.policy_delay == 0:
-        _soft_update(agent.actor_target, agent.actor, cfg.tau)
-        _soft_update(agent.critics_target, agent.critics, cfg.tau)
+        if agent.n_updates > cfg.actor_warmup:
+            a = agent.actor(batch.obs)
+            loss = -agent.critics.first(batch.obs, a).mean()
+            if cfg.action_l2 > 0:
+                loss = loss + cfg.action_l2 * (a**2).mean()
+            agent.actor_opt.zero_grad(set_to_none=True)
+            loss.backward(inputs=agent._actor_params)
+            agent.actor_opt.step()
+            actor_loss = loss.item()
+        with torch.no_grad():
+            torch._foreach_lerp_(agent._targets, agent._sources, cfg.tau)
     return critic_loss.item(), actor_loss
 
 
