@@ -25,7 +25,7 @@ from formctl.formations import template
 from formctl.layouts import LAYOUTS
 from formctl.scenario import FormationSpec, ObstacleSpec, ScenarioConfig, validate_scenario
 
-__all__ = ["FAMILIES", "DEFAULT_SIZES", "grid_crossing", "ring", "make_family", "family_configs"]
+__all__ = ["FAMILIES", "DEFAULT_SIZES", "grid_crossing", "ring", "make_family", "family_configs", "parse_families"]
 
 _SHAPES = ("triangle", "square", "x")
 
@@ -230,3 +230,40 @@ def family_configs(source: str, episodes: int, seed: int) -> list[ScenarioConfig
         except ValueError:
             raise ConfigError(f"scenario {source!r}: the size must be an integer, got {parts[2]!r}") from None
     return [make_family(parts[1], seed + i, size) for i in range(episodes)]
+
+
+def parse_families(text: str, flag: str = "families") -> list[tuple[str, int | None]]:
+    """The families named by ``text``: a comma list ``NAME[:SIZE],...`` or ``all`` (every family, default sizes).
+
+    ``flag`` prefixes the error messages (the command-line option). Each entry is returned once,
+    in order, as ``(name, size)`` with ``size`` None for the family's `DEFAULT_SIZES` entry.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown name (the message names it and lists the valid ones), a size that is not
+        a positive integer, or an empty list.
+    """
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if "all" in items:
+        if len(items) > 1:
+            raise ConfigError(f"{flag}: 'all' already names every family; give it alone or list names")
+        return [(name, None) for name in FAMILIES]
+    out: list[tuple[str, int | None]] = []
+    for item in items:
+        name, _, size_text = item.partition(":")
+        if name not in FAMILIES:
+            raise ConfigError(f"{flag}: unknown family {name!r}; valid: all, {', '.join(FAMILIES)}")
+        size = None
+        if size_text:
+            try:
+                size = int(size_text)
+            except ValueError:
+                size = 0
+            if size < 1:
+                raise ConfigError(f"{flag}: {item!r}: the size must be a positive integer, got {size_text!r}")
+        if (name, size) not in out:
+            out.append((name, size))
+    if not out:
+        raise ConfigError(f"{flag}: name at least one family, or all ({', '.join(FAMILIES)})")
+    return out

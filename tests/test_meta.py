@@ -16,7 +16,8 @@ STRICT = ("formctl.dynamics", "formctl.kabsch", "formctl.formations", "formctl.m
           "formctl.safety.projection", "formctl.safety.solvers", "formctl.safety.gate", "formctl.world",
           "formctl.evaluation", "formctl.pipeline", "formctl.controller")
 #: Modules whose public classes' public methods must document every parameter too.
-STRICT_METHODS = tuple(f"formctl.analysis.{m}" for m in ("perturbation", "linear", "tables", "ablation", "plots", "report"))
+STRICT_METHODS = tuple(f"formctl.analysis.{m}" for m in ("perturbation", "linear", "tables", "ablation", "plots", "report",
+                                                       "family_table"))
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -14,6 +14,8 @@ from formctl.errors import ConfigError
 
 __all__ = [
     "MAX_EPISODES",
+    "CONDITIONS",
+    "parse_conditions",
     "seed_int",
     "positive_int",
     "check_common_args",
@@ -49,6 +51,27 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+#: The evaluation conditions: ``disturbed`` is the paper's Gaussian disturbance.
+CONDITIONS = ("nominal", "disturbed")
+
+
+def parse_conditions(text: str, flag: str = "--conditions") -> list[str]:
+    """The conditions of a comma list (``nominal,disturbed``), in order, each once.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown condition (the message names it and the valid ones) or an empty list.
+    """
+    conds = list(dict.fromkeys(c.strip() for c in text.split(",") if c.strip()))
+    for c in conds:
+        if c not in CONDITIONS:
+            raise ConfigError(f"{flag}: unknown condition {c!r}; choose from {', '.join(CONDITIONS)}")
+    if not conds:
+        raise ConfigError(f"{flag}: give at least one of {', '.join(CONDITIONS)}")
+    return conds
 
 
 SCENARIO_HELP = "scenario: a TOML path, or a preset: paper, random (one random scenario per episode), random:SEED"

@@ -22,7 +22,14 @@ import numpy as np
 
 from formctl.builder import build_pipeline
 from formctl.commands.backend import add_backend_args, executor_kwargs
-from formctl.commands.common import add_episode_args, add_pipeline_args, add_scenario_arg, spec_from_args
+from formctl.commands.common import (
+    CONDITIONS,
+    add_episode_args,
+    add_pipeline_args,
+    add_scenario_arg,
+    parse_conditions,
+    spec_from_args,
+)
 from formctl.errors import ConfigError
 from formctl.evaluation import evaluate, scenario_configs
 from formctl.generators import paper_scenario
@@ -32,9 +39,7 @@ from formctl.registry import GUIDANCE
 from formctl.sweep.executor import Cell, raise_failures, run_cells
 from formctl.world import World
 
-__all__ = ["DEFAULT_LAWS", "DEFAULT_EPISODES", "add_parser", "main", "TimedGuidance", "TimedFilter", "COLUMNS", "compare", "compare_cell"]
-
-CONDITIONS = ("nominal", "disturbed")
+__all__ = ["CONDITIONS", "DEFAULT_LAWS", "DEFAULT_EPISODES", "add_parser", "main", "TimedGuidance", "TimedFilter", "COLUMNS", "compare", "compare_cell"]
 
 #: What ``formctl compare`` with no flags runs: every guidance law, a handful of episodes each.
 DEFAULT_LAWS = ("paper", "virtual", "nmpc")
@@ -153,11 +158,8 @@ def compare(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     for g in laws:
         if g not in GUIDANCE:
             raise ConfigError(f"--guidance: unknown guidance {g!r}; choose from {', '.join(sorted(GUIDANCE))}")
-    conds = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    for c in conds:
-        if c not in CONDITIONS:
-            raise ConfigError(f"--conditions: unknown condition {c!r}; choose from {', '.join(CONDITIONS)}")
-    if not laws or not conds:
+    conds = parse_conditions(args.conditions)
+    if not laws:
         raise ConfigError("--guidance and --conditions need at least one entry each")
     opts = {k: v for k, v in vars(args).items() if k != "func"}
     cells = [Cell(f"{law}-{cond}", compare_cell, {"opts": opts, "law": law, "cond": cond})

@@ -1,4 +1,8 @@
-"""``formctl eval CHECKPOINT|CONTROLLER|GUIDANCE``: the paper's Table III/IV/V columns over many episodes."""
+"""``formctl eval CHECKPOINT|CONTROLLER|GUIDANCE``: the paper's Table III/IV/V columns over many episodes.
+
+With ``--families NAMES|all`` it evaluates TARGET (and the guidance law alone) on every scenario
+family instead, one table row per family: `formctl.commands.eval_families`.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +15,8 @@ import numpy as np
 
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.commands.backend import add_backend_args, executor_kwargs
-from formctl.commands.common import SCENARIO_HELP, add_episode_args, add_pipeline_args
+from formctl.commands.common import SCENARIO_HELP, add_episode_args, add_pipeline_args, positive_int
+from formctl.commands.eval_families import add_family_args
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
 from formctl.evaluation import evaluate, scenario_configs
@@ -31,13 +36,23 @@ COLUMNS = (
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``eval``."""
-    p = sub.add_parser("eval", help="evaluate a checkpoint, a controller or a guidance law (Tables III-V)")
-    p.add_argument("target", help="checkpoint/policy file, registered controller (residual-td3, ...) or guidance law")
+    p = sub.add_parser(
+        "eval", help="evaluate a checkpoint, a controller or a guidance law (Tables III-V), or per family",
+        description="Evaluate TARGET over --episodes episodes (Tables III-V). With --families, evaluate it on "
+                    "every named scenario family instead (with the guidance law alone as the baseline), under "
+                    "each of --conditions, one resumable cell per (family, condition, controller), and write "
+                    "OUT/families.csv, families.json and families.md: success % [95 % CI] / time to goal / "
+                    "collisions per episode (and margin violations with a filter) per family and controller. "
+                    "Example: formctl eval residual-td3,residual-ddpg --families all --conditions nominal,disturbed")
+    p.add_argument("target", help="checkpoint/policy file, registered controller (residual-td3, ...) or guidance "
+                                  "law; with --families, a comma list of them")
     p.add_argument("--scenario", default="random", help=SCENARIO_HELP)
     add_episode_args(p, default_out="results/eval")
     add_pipeline_args(p)
     p.set_defaults(episodes=100, seed=10000)
     p.add_argument("--mismatch", default=None, help="model mismatch, e.g. gain_v=0.8,bias_omega=0.1,slip=0.2")
+    p.add_argument("--horizon", type=positive_int, default=None, help="steps per episode (unset: the scenario's)")
+    add_family_args(p)
     add_backend_args(p)
     p.set_defaults(func=main)
 
@@ -75,6 +90,14 @@ def main(args: argparse.Namespace) -> int:
     """Evaluate ``args.target`` (one executor cell) and write episodes, ``metrics.json`` and ``table.json``."""
     if args.controller is not None:
         raise ConfigError("--controller: give the controller or checkpoint as the positional TARGET")
+    if args.families is not None:
+        from formctl.commands import eval_families
+
+        return eval_families.main(args)
+    if args.conditions is not None:
+        raise ConfigError("--conditions: only with --families (use --noise for one disturbed run)")
+    if "," in args.target and not Path(args.target).exists():
+        raise ConfigError(f"TARGET: {args.target!r} names several targets; that needs --families")
     opts = {k: v for k, v in vars(args).items() if k != "func"}
     results = run_cells([Cell("eval", eval_cell, {"opts": opts})], progress=False, **executor_kwargs(args))
     raise_failures(results, "eval")
@@ -103,12 +126,16 @@ def eval_cell(opts: dict[str, Any]) -> tuple[str, dict[str, tuple[float, float]]
     configs = scenario_configs(args.scenario, args.episodes, args.seed)
     seeds = [args.seed + i for i in range(args.episodes)]
     names = sorted({c.scenario.name for c in configs})
-    meta = {"scenario_name": names[0] if len(names) == 1 else args.scenario, "config": {"target": args.target, "scenario": args.scenario, "pipeline": spec.as_dict(),
-                       "mismatch": mm.as_dict(), "seed": args.seed}}
+    horizon = getattr(args, "horizon", None)
+    config = {"target": args.target, "scenario": args.scenario, "pipeline": spec.as_dict(), "mismatch": mm.as_dict(),
+              "seed": args.seed}
+    if horizon is not None:
+        config["horizon"] = horizon
+    meta = {"scenario_name": names[0] if len(names) == 1 else args.scenario, "config": config}
     out = Path(args.out)
     doc = evaluate(configs, pipeline, seeds, out, batch=args.batch, meta=meta, overwrite=args.overwrite,
                    progress=not args.no_progress and getattr(args, "backend", "local") == "local", command="eval",
-                   outputs=("table.json",))
+                   outputs=("table.json",), horizon=horizon)
     label = f"{args.target} {'disturbed' if args.noise else 'nominal'}{'' if mm.nominal else ' mismatch'}"
     summary = table_summary(doc["episodes"])
     atomic_write_text(out / "table.json",

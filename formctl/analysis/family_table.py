@@ -1,0 +1,202 @@
+"""The per-family evaluation table: one row per (family, condition), one column per controller.
+
+Each cell holds the episodes of one evaluation run folder and shows
+``success % [95 % CI] / time to goal s / collisions per episode`` (and safety-margin violations
+per episode when a safety filter is on). The statistics are those of
+`formctl.analysis.tables.episode_stats`: a Wilson score interval for the success rate, a
+Student t interval of the mean otherwise, time to goal over successful episodes only. The table
+is written as ``<stem>.csv`` (wide: a block of columns per controller), ``<stem>.json`` (every
+figure of `formctl.analysis.tables.FIGURES` per cell) and ``<stem>.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formctl.analysis.tables import Row, Stat
+from formctl.io import atomic_write_text
+
+__all__ = ["Column", "FamilyRow", "FamilyTable", "CELL_FIGURES", "cell_text"]
+
+#: The figures of a cell, in order (keys of `formctl.analysis.tables.FIGURES`); the last only with a filter.
+CELL_FIGURES = ("success", "time_to_goal", "collisions", "safety_violations")
+
+
+@dataclass(frozen=True)
+class Column:
+    """One controller of the table.
+
+    Attributes
+    ----------
+    key : str
+        Short name (the cell folders' last component, the CSV prefix).
+    title : str
+        Header of the column (``paper guidance alone``, ``+ residual-td3``).
+    spec : dict
+        Its `formctl.builder.PipelineSpec` as a dict (nominal; each condition sets ``noise``).
+    """
+
+    key: str
+    title: str
+    spec: dict[str, Any]
+
+
+@dataclass
+class FamilyRow:
+    """One (family, condition) line of the table.
+
+    Attributes
+    ----------
+    family : str
+        Family name (a key of `formctl.families.FAMILIES`).
+    size : int
+        Formations per scenario.
+    condition : str
+        ``nominal`` or ``disturbed``.
+    cells : dict of str -> Row
+        Column key -> the cell's episodes (`Row.skipped` holds the error of a failed cell).
+    folders : dict of str -> str
+        Column key -> the cell's run folder, relative to the table's folder.
+    """
+
+    family: str
+    size: int
+    condition: str
+    cells: dict[str, Row] = field(default_factory=dict)
+    folders: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        """``family (size)``."""
+        return f"{self.family} ({self.size})"
+
+
+def _num(s: Stat, scale: float, dec: int) -> str:
+    return "-" if s.n == 0 or not np.isfinite(s.mean) else f"{s.mean * scale:.{dec}f}"
+
+
+def cell_text(row: Row, with_violations: bool = False) -> str:
+    """``success % [95 % CI] / time to goal s / collisions per episode`` of one cell.
+
+    Parameters
+    ----------
+    row : Row
+        The cell's episodes (a failed cell reads ``failed: <error>``).
+    with_violations : bool
+        Append ``/ <safety-margin violations per episode> viol.`` (a filter is on).
+    """
+    if row.skipped:
+        return f"failed: {row.skipped}"
+    if not row.episodes:
+        return "-"
+    st = row.stats()
+    s = st["success"]
+    txt = f"{100 * s.mean:.1f} [{100 * s.lo:.1f}, {100 * s.hi:.1f}]"
+    ttg = _num(st["time_to_goal"], 1.0, 1)
+    txt += f" / {ttg} s" if ttg != "-" else " / -"
+    txt += f" / {_num(st['collisions'], 1.0, 2)}"
+    if with_violations:
+        txt += f" / {_num(st['safety_violations'], 1.0, 2)} viol."
+    return txt
+
+
+@dataclass
+class FamilyTable:
+    """The whole table: columns (controllers), rows (family, condition) and the run's settings.
+
+    Attributes
+    ----------
+    columns : list of Column
+    rows : list of FamilyRow
+    with_violations : bool
+        Cells also show the safety-margin violations (a safety filter is on).
+    meta : dict
+        Settings recorded in the JSON document (episodes, seed, horizon, pipeline...).
+    """
+
+    columns: list[Column]
+    rows: list[FamilyRow]
+    with_violations: bool = False
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def figures(self) -> tuple[str, ...]:
+        """The figures of every cell: `CELL_FIGURES`, without the violations when no filter is on."""
+        return CELL_FIGURES if self.with_violations else CELL_FIGURES[:-1]
+
+    def markdown(self) -> str:
+        """The table in Markdown, preceded by a line saying what a cell holds."""
+        what = "success % [95 % CI] / time to goal s (successful episodes) / collisions per episode"
+        if self.with_violations:
+            what += " / safety-margin violations per episode"
+        head = ["family", "condition", "n"] + [c.title for c in self.columns]
+        lines = [f"Cells: {what}.", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in self.rows:
+            counts = sorted({len(r.cells[c.key].episodes) for c in self.columns if not r.cells[c.key].skipped})
+            n = "/".join(map(str, counts)) or "0"
+            cells = [cell_text(r.cells[c.key], self.with_violations).replace("|", "/") for c in self.columns]
+            lines.append("| " + " | ".join([r.label, r.condition, n, *cells]) + " |")
+        return "\n".join(lines)
+
+    def csv(self) -> str:
+        """CSV, one line per row: ``family, size, condition``, then per column ``<key>.episodes``,
+        ``<key>.error`` and ``<key>.<figure>_mean, _ci_lo, _ci_hi, _n`` (success as a fraction)."""
+        buf = io.StringIO()
+        head = ["family", "size", "condition"]
+        for c in self.columns:
+            head += [f"{c.key}.episodes", f"{c.key}.error"]
+            for f in self.figures():
+                head += [f"{c.key}.{f}_{x}" for x in ("mean", "ci_lo", "ci_hi", "n")]
+        w = csv.writer(buf)
+        w.writerow(head)
+        for r in self.rows:
+            line: list[Any] = [r.family, r.size, r.condition]
+            for c in self.columns:
+                cell = r.cells[c.key]
+                line += [len(cell.episodes), cell.skipped or ""]
+                st = cell.stats()
+                for f in self.figures():
+                    s = st[f]
+                    line += ["" if not np.isfinite(v) else repr(float(v)) for v in (s.mean, s.lo, s.hi)] + [s.n]
+            w.writerow(line)
+        return buf.getvalue()
+
+    def as_json(self) -> dict[str, Any]:
+        """The table as a JSON document: columns, rows with every figure's stats per cell, meta."""
+        rows = []
+        for r in self.rows:
+            cells = {}
+            for c in self.columns:
+                cell = r.cells[c.key]
+                cells[c.key] = {"folder": r.folders.get(c.key), "episodes": len(cell.episodes),
+                                "error": cell.skipped, "wall_time_s": cell.wall_time,
+                                "stats": {k: s.as_dict() for k, s in cell.stats().items()},
+                                "text": cell_text(cell, self.with_violations)}
+            rows.append({"family": r.family, "size": r.size, "condition": r.condition, "cells": cells})
+        return {"columns": [{"key": c.key, "title": c.title, "spec": c.spec} for c in self.columns],
+                "rows": rows, **self.meta}
+
+    def write(self, out: str | Path, stem: str = "families") -> list[Path]:
+        """Write ``<stem>.csv``, ``<stem>.json`` and ``<stem>.md`` into ``out``; returns their paths.
+
+        Parameters
+        ----------
+        out : path
+            Folder (created if missing).
+        stem : str
+            File name without the suffix.
+        """
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = [out / f"{stem}.csv", out / f"{stem}.json", out / f"{stem}.md"]
+        atomic_write_text(paths[0], self.csv())
+        atomic_write_text(paths[1], json.dumps(self.as_json(), indent=2) + "\n")
+        atomic_write_text(paths[2], self.markdown() + "\n")
+        return paths
+

@@ -1,0 +1,137 @@
+"""``formctl eval TARGET --families``: the table files, numbers from the cells, resume after an interrupt, bad names."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import formctl.runfolder as runfolder
+from formctl.analysis.family_table import Column, FamilyRow, FamilyTable, cell_text
+from formctl.analysis.tables import Row
+from formctl.cli import main
+from formctl.errors import ConfigError
+from formctl.families import FAMILIES, parse_families
+
+ARGV = ["eval", "residual-td3", "--families", "swap,gap", "--episodes", "2", "--horizon", "80", "--workers", "1",
+        "--no-progress"]
+FOLDERS = ["swap-2/nominal/paper", "swap-2/nominal/residual-td3", "gap-3/nominal/paper", "gap-3/nominal/residual-td3"]
+
+
+def _state(folder: Path) -> dict[str, tuple[int, str]]:
+    return {str(p.relative_to(folder)): (p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest())
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _check_against_cells(out: Path) -> dict:
+    doc = json.loads((out / "families.json").read_text())
+    assert [c["key"] for c in doc["columns"]] == ["paper", "residual-td3"]
+    assert doc["columns"][0]["spec"]["controller"] is None and doc["columns"][1]["spec"]["controller"] == "residual-td3"
+    assert [(r["family"], r["size"], r["condition"]) for r in doc["rows"]] == [("swap", 2, "nominal"), ("gap", 3, "nominal")]
+    assert doc["episodes_per_family"] == 2 and doc["seed"] == 10000 and doc["horizon"] == 80
+    folders = []
+    for r in doc["rows"]:
+        for cell in r["cells"].values():
+            folders.append(cell["folder"])
+            eps = json.loads((out / cell["folder"] / "metrics.json").read_text())["episodes"]
+            assert len(eps) == cell["episodes"] == 2 and [e["seed"] for e in eps] == [10000, 10001]
+            st = cell["stats"]
+            success = np.array([e["success"] for e in eps], float)
+            assert st["success"]["mean"] == pytest.approx(success.mean())
+            lo, hi = st["success"]["ci95"]
+            assert 0.0 <= lo <= success.mean() <= hi <= 1.0 and hi - lo > 0.3  # Wilson, 2 episodes: wide
+            assert st["collisions"]["mean"] == pytest.approx(np.mean([e["collisions"] for e in eps]))
+            ttg = [e["time_to_goal"] for e in eps if e["success"]]
+            assert st["time_to_goal"]["n"] == len(ttg)
+            if ttg:
+                assert st["time_to_goal"]["mean"] == pytest.approx(np.mean(ttg))
+            assert cell["text"].startswith(f"{100 * success.mean():.1f} [")
+    assert folders == FOLDERS
+    return doc
+
+
+def test_families_table_matches_the_cells_and_a_rerun_reuses_them(tmp_path, capsys):
+    out = tmp_path / "fam"
+    assert main([*ARGV, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    doc = _check_against_cells(out)
+    assert doc["cells"] == 4 and doc["reused"] == 0 and doc["failed"] == []
+    md = (out / "families.md").read_text()
+    assert "| family | condition | n | paper guidance alone | + residual-td3 |" in md
+    assert "| swap (2) | nominal | 2 |" in md and "success % [95 % CI]" in md and md.strip() in printed
+    lines = list(csv.DictReader((out / "families.csv").open()))
+    assert [(x["family"], x["condition"]) for x in lines] == [("swap", "nominal"), ("gap", "nominal")]
+    for line, row in zip(lines, doc["rows"]):
+        for key in ("paper", "residual-td3"):
+            assert float(line[f"{key}.success_mean"]) == row["cells"][key]["stats"]["success"]["mean"]
+            assert float(line[f"{key}.collisions_ci_hi"]) == row["cells"][key]["stats"]["collisions"]["ci95"][1]
+            assert "safety_violations_mean" not in " ".join(line)  # no filter: no violations column
+    before = _state(out / "swap-2")
+    assert main([*ARGV, "--out", str(out)]) == 0  # everything finished: reused, no cell file touched
+    assert _state(out / "swap-2") == before
+    assert json.loads((out / "families.json").read_text())["reused"] == 4
+    assert "4 of 4 cells already finished" in capsys.readouterr().err
+
+
+def test_an_interrupted_run_resumes_its_unfinished_cell(tmp_path, monkeypatch):
+    out = tmp_path / "fam"
+    real = runfolder.RunFolder.finished
+    calls = []
+
+    def finished(self, *a, **kw):  # Ctrl-C right after the first episode of the third cell is saved
+        real(self, *a, **kw)
+        calls.append(1)
+        if len(calls) == 5:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(runfolder.RunFolder, "finished", finished)
+    assert main([*ARGV, "--out", str(out)]) == 130
+    monkeypatch.setattr(runfolder.RunFolder, "finished", real)
+    done = [f for f in FOLDERS if (out / f / "metrics.json").exists()]
+    assert done == FOLDERS[:2] and not (out / "families.json").exists()
+    partial = out / FOLDERS[2]
+    assert (partial / "episode_000.npz").exists() and not (partial / "episode_001.npz").exists()
+    kept = {f: _state(out / f) for f in done}
+    first = _state(partial)["episode_000.npz"]
+    assert main([*ARGV, "--out", str(out)]) == 0
+    assert {f: _state(out / f) for f in done} == kept  # finished cells untouched
+    assert _state(partial)["episode_000.npz"] == first  # the finished episode of the cut cell is kept
+    doc = _check_against_cells(out)
+    assert doc["reused"] == 2
+
+
+def test_bad_family_names_and_flags_are_refused_with_the_valid_ones(tmp_path, capsys):
+    out = str(tmp_path / "x")
+    assert main(["eval", "residual-td3", "--families", "ring,nope", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "--families: unknown family 'nope'" in err and "valid: all, " + ", ".join(FAMILIES) in err
+    assert main(["eval", "residual-td3", "--families", "ring:zero", "--out", out]) == 2
+    assert "the size must be a positive integer" in capsys.readouterr().err
+    assert main(["eval", "residual-td3", "--families", "all", "--conditions", "windy", "--out", out]) == 2
+    assert "--conditions: unknown condition 'windy'; choose from nominal, disturbed" in capsys.readouterr().err
+    assert main(["eval", "residual-td3", "--families", "ring", "--mismatch", "gain_v=0.8", "--out", out]) == 2
+    assert main(["eval", "residual-td3,residual-ddpg", "--out", out]) == 2
+    assert "needs --families" in capsys.readouterr().err
+    assert main(["eval", "residual-td3", "--families", "ring", "--noise", "--conditions", "nominal", "--out", out]) == 2
+    assert not Path(out).exists()
+    assert parse_families("all") == [(name, None) for name in FAMILIES]
+    assert parse_families("ring:8, swap, ring:8") == [("ring", 8), ("swap", None)]
+    with pytest.raises(ConfigError, match="give it alone"):
+        parse_families("all,ring")
+
+
+def test_cells_show_the_ci_and_the_violations_when_a_filter_is_on():
+    eps = [{"success": True, "steps": 50, "time_to_goal": 10.0, "collisions": 0, "safety_violations": 1},
+           {"success": False, "steps": 80, "time_to_goal": None, "collisions": 2, "safety_violations": 3}]
+    row = Row("x", "nominal", {}, eps)
+    assert cell_text(row) == "50.0 [9.5, 90.5] / 10.0 s / 1.00"
+    assert cell_text(row, with_violations=True) == "50.0 [9.5, 90.5] / 10.0 s / 1.00 / 2.00 viol."
+    assert cell_text(Row("x", "nominal", {}, skipped="ValueError: boom")) == "failed: ValueError: boom"
+    table = FamilyTable([Column("x", "+ x", {})], [FamilyRow("ring", 6, "nominal", {"x": row}, {"x": "ring-6/nominal/x"})],
+                        with_violations=True)
+    assert "x.safety_violations_mean" in table.csv().splitlines()[0]
+    assert "safety-margin violations per episode" in table.markdown()
