@@ -11,13 +11,13 @@ replay buffer, in the same process:
   ``torch._foreach_mul_`` / ``torch._foreach_add_`` pair over all target parameters;
 * ``fused``: ``Adam(fused=True)`` and one ``torch._foreach_lerp_`` over all target parameters.
 
-Each loop runs blocks of 100 updates, interleaved round by round (the order rotates each
+Each loop runs blocks of 50 updates (``--block``), interleaved round by round (the order rotates each
 round), so that load from other processes hits every loop alike; the figures are the medians
 over the rounds, and the ratio is the median per-round ratio of formctl to the plain variant
 with the best median. Everything runs on 1 thread. The ratio is measured in this run, so it
 does not depend on the machine.
 
-Run: ``OMP_NUM_THREADS=1 taskset -c 1 python benchmarks/bench_td3.py [--updates 1000] [--hidden 256 128]``
+Run: ``OMP_NUM_THREADS=1 taskset -c 1 python benchmarks/bench_td3.py [--updates 1500] [--hidden 256 128]``
 """
 
 from __future__ import annotations
@@ -158,7 +158,8 @@ def bench_env(num_envs: int, steps: int) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--updates", type=int, default=1000, help="updates per loop and network size (default 1000)")
+    p.add_argument("--updates", type=int, default=1500, help="updates per loop and network size (default 1500)")
+    p.add_argument("--block", type=int, default=50, help="updates per timed block (default 50)")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 128], help="hidden widths to run (2 layers each)")
     p.add_argument("--env-steps", type=int, default=300, help="environment steps (0: skip the environment rows)")
     args = p.parse_args()
@@ -167,13 +168,14 @@ def main() -> None:
     fill(buf, 200_000, np.random.default_rng(0))
     for width in args.hidden:
         cfg = AlgoConfig(hidden=(width, width))
-        rates = bench_updates(cfg, buf, args.updates)
+        rates = bench_updates(cfg, buf, args.updates, args.block)
         med = {k: float(np.median(v)) for k, v in rates.items()}
         best = max(PLAIN, key=med.__getitem__)
         ratio = float(np.median(rates["formctl"] / rates[best]))
         print(f"TD3 updates/s (batch {cfg.batch_size}, 2x{width} nets, 1 thread, median of {len(rates[best])} "
-              "blocks of 100): " + ", ".join(f"{k} {v:.0f}" for k, v in med.items())
-              + f"; formctl/best plain ({best}) = {ratio:.3f} (target >= 0.95)")
+              f"blocks of {args.block}): " + ", ".join(f"{k} {v:.0f}" for k, v in med.items())
+              + f"; formctl/best plain ({best}) = {ratio:.3f} (target >= 0.95); formctl/each: "
+              + ", ".join(f"{k} {np.median(rates['formctl'] / rates[k]):.3f}" for k in PLAIN))
     if args.env_steps > 0:
         for n in (1, 16, 64):
             print(f"environment transitions/s, {n:3d} envs x 12 robots (paper guidance + gate + Kabsch + reward + obs): "
