@@ -420,3 +420,38 @@ def test_projection_qp_equals_its_dense_form_bit_for_bit(seed, n, r, scale):
     assert found == project_box_rows_dense(v, C, d, r, lo, hi, x_d)
     if found:
         np.testing.assert_array_equal(x, x_d)
+
+
+NOISE_ROWS = __import__("pathlib").Path(__file__).parent / "data" / "projection_noise_rows.npz"
+
+
+def test_projection_qp_ignores_rows_whose_normal_is_rounding_noise():
+    # Recorded from a 64-robot grid crossing (block filter, solver="batched"): a formation-pair row
+    # whose gradient cancels to ~1e-16 in the block; normalised, it became a real constraint and
+    # the projection method gave up where DAQP solved (623 fallback steps in that episode).
+    from formctl.safety._qp_kernels import project_box_rows
+    from formctl.safety.solvers import _solve_daqp
+
+    data = np.load(NOISE_ROWS)
+    for i in range(3):
+        q, G, h, lb, ub = (data[f"{k}{i}"] for k in ("q", "G", "h", "lb", "ub"))
+        assert ((np.abs(G) > 0) & (np.abs(G) < 1e-12)).any()  # a noise entry, as recorded
+        x = np.empty(q.size)
+        assert project_box_rows(-q, -G, -h, G.shape[0], lb, ub, x)
+        assert (G @ x - h).max() <= 1e-12 and (x >= lb - 1e-12).all() and (x <= ub + 1e-12).all()
+        ref = _solve_daqp(np.eye(q.size), q, G, h, lb, ub)
+        assert 0.5 * x @ x + q @ x == pytest.approx(0.5 * ref.x @ ref.x + q @ ref.x, abs=1e-9)
+
+
+def test_batched_solver_falls_back_to_daqp_when_the_projection_gives_up(monkeypatch):
+    import formctl.safety.solvers as solvers
+
+    q, G, h = np.array([-1.0, -1.0]), np.array([[1.0, 1.0]]), np.array([1.0])
+    lb, ub = np.full(2, -2.0), np.full(2, 2.0)
+    good = solvers.solve_qp("batched", np.eye(2), q, G, h, lb, ub)
+    monkeypatch.setattr(solvers, "_solve_projection",
+                        lambda *a: solvers.QpResult(x=None, found=False, seconds=0.0))
+    again = solvers.solve_qp("batched", np.eye(2), q, G, h, lb, ub)
+    assert good.found and again.found
+    np.testing.assert_allclose(again.x, good.x, atol=1e-9)
+    np.testing.assert_allclose(good.x, [0.5, 0.5], atol=1e-12)

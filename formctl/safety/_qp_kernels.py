@@ -132,7 +132,7 @@ def _project_box_rows(v, C, d, nc, lo, hi, x, Q, R, u, work, act, in_act):  # pr
                 for i in range(n):
                     s += C[k, i] * x[i]
                     nrm += C[k, i] * C[k, i]
-                if nrm == 0.0:
+                if nrm <= 1e-24:  # |normal| <= 1e-12: rounding noise of a zero row (a gradient that cancels)
                     if s < -1e-12:
                         return False  # 0 >= d with d > 0: infeasible
                     continue

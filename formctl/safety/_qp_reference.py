@@ -56,7 +56,7 @@ def _project_box_rows_dense(v, C, d, nc, lo, hi, x, Q, R, u, work, act, in_act):
             for i in range(n):
                 s += npv[i] * x[i]
                 nrm += npv[i] * npv[i]
-            if nrm == 0.0:
+            if nrm <= 1e-24:  # |normal| <= 1e-12: rounding noise of a zero row (a gradient that cancels)
                 if s < -1e-12:
                     return False  # 0 >= d with d > 0: infeasible
                 continue

@@ -278,8 +278,21 @@ class CentralCbfFilter:
         if failed.size:
             A, h, needed, _ = _central_kernel_rows(poses[failed], v[failed], world, p, envs=failed)
             kinds = central_kinds(world, p)
+            vmax = float(world.v_max)
             for j, e in enumerate(failed):
                 be = -p.gamma * h[j]
+                # The projection method gave up (it can, on degenerate row sets): DAQP on the same
+                # QP first, then the relaxation, as after a failed backend QP.
+                rows = needed[j]
+                res = solve_qp("daqp", np.eye(n), -v[e], -A[j][rows], -be[rows], np.full(n, -vmax), np.full(n, vmax))
+                self.qp_seconds += res.seconds
+                if res.found:
+                    x = np.clip(res.x, -vmax, vmax)
+                    m_e = A[j] @ x - be
+                    if m_e.min(initial=0.0) >= -TOL:
+                        out[e], status[e] = x, 1
+                        active[e] = ((np.abs(m_e) <= TOL) & needed[j]).sum()
+                        continue
                 out[e], sec = relaxed_speeds(A[j], be, h[j], v[e], kinds, world, p, self.solver, self.slack_penalty)
                 self.qp_seconds += sec
                 m_e = A[j] @ out[e] - be

@@ -166,7 +166,12 @@ def solve_qp(
     """
     if solver == BATCHED:
         if P.shape == (q.size, q.size) and np.array_equal(P, np.eye(q.size)):
-            return _solve_projection(q, G, h, lb, ub)
+            res = _solve_projection(q, G, h, lb, ub)
+            if res.found:
+                return res
+            # the projection method gave up (degenerate rows): DAQP on the same QP
+            again = _solve_daqp(P, q, G, h, lb, ub)
+            return QpResult(x=again.x, found=again.found, seconds=res.seconds + again.seconds)
         solver = "daqp"
     if solver == "daqp":
         return _solve_daqp(P, q, G, h, lb, ub)
