@@ -11,7 +11,8 @@ Backends
     A `concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start method (default workers:
     the CPUs this process may use). ``workers=1`` (or a single cell) runs in this process.
 ``ray``
-    Each cell is a Ray task (``num_cpus=1``). Connects to ``address`` / ``RAY_ADDRESS`` when
+    One Ray actor per CPU of the cluster (``num_cpus=1`` each) runs cell after cell, costliest
+    first, so each worker process imports formctl once. Connects to ``address`` / ``RAY_ADDRESS`` when
     given, to an already initialised Ray, or else starts a local Ray with ``workers`` CPUs.
     Ray is imported only here, and only when asked for (the ``ray`` extra).
 """
@@ -285,6 +286,14 @@ def _run_local(cells: Sequence[Cell], workers: int, bar: _Progress, log, results
     bar.show(0)
 
 
+class _RayWorker:
+    """A Ray actor that runs cells one after another in one warm process."""
+
+    def run(self, func: Callable[..., Any], kwargs: Mapping[str, Any]) -> tuple[Any, ...]:
+        """`_call` in this actor's process."""
+        return _call(func, kwargs)
+
+
 def _import_ray():  # noqa: ANN202 - the ray module
     try:
         import ray
@@ -307,32 +316,43 @@ def _run_ray(cells: Sequence[Cell], workers: int | None, address: str | None, ba
             ray.init(address="local", num_cpus=workers or default_workers(), include_dashboard=False,
                      log_to_driver=False)
         started = True
+    actors: dict[Any, Any] = {}  # ref in flight -> (key, actor)
+    made: list[Any] = []
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(_call)
-        refs = {task.remote(c.func, dict(c.kwargs)): c.key for c in cells}
-        pending = list(refs)
+        # One long-lived worker per CPU (an actor), fed cell after cell, longest first: each pays
+        # formctl's import and the compiled kernels' loading once, as the local pool's workers do
+        # (Ray tasks were spread over more worker processes, each paying it again).
+        worker = ray.remote(num_cpus=1, max_restarts=0)(_RayWorker)
         cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
-        while pending:
-            bar.show(min(cpus, len(pending)))
-            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+        todo = sorted(cells, key=lambda c: -c.cost)[::-1]  # popped from the end: costliest first
+        idle = [worker.remote() for _ in range(min(cpus, len(cells)))]
+        made.extend(idle)
+        while todo or actors:
+            while todo and idle:
+                c, actor = todo.pop(), idle.pop()
+                actors[actor.run.remote(c.func, dict(c.kwargs))] = (c.key, actor)
+            bar.show(len(actors))
+            done, _ = ray.wait(list(actors), num_returns=1, timeout=1.0)
             for ref in done:
-                key = refs[ref]
+                key, actor = actors.pop(ref)
                 try:
                     res = _result(key, ray.get(ref))
-                except Exception as exc:  # noqa: BLE001 - the task's worker died
+                    idle.append(actor)
+                except Exception as exc:  # noqa: BLE001 - the actor's process died: a fresh one takes its place
                     res = CellResult(key, error=f"{type(exc).__name__}: {exc}")
+                    idle.append(worker.remote())
+                    made.append(idle[-1])
                 results[key] = res
                 bar.finish(res, log)
         bar.show(0)
-    except BaseException:
-        for ref, key in refs.items():
-            if key not in results:
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception:  # noqa: BLE001, S110 - best effort on the way out
-                    pass
-        raise
     finally:
+        # The actors hold their CPUs until killed (a later call in this process, or another
+        # driver on the same cluster, needs them); on an interrupt this also stops the cells.
+        for actor in made:
+            try:
+                ray.kill(actor)
+            except Exception:  # noqa: BLE001, S110 - best effort on the way out
+                pass
         if started:
             ray.shutdown()
 
