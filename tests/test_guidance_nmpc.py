@@ -359,3 +359,14 @@ def test_closed_form_multipliers_are_the_solvers(n_obs, n_oth):
     assert free is not None and nlp["success"]
     np.testing.assert_allclose(free["lam_g"], nlp["lam_g"], atol=1e-4)  # IPOPT's barrier on the slack bounds
     assert np.abs(nlp["lam_g"]).max() > 0.1  # not trivially zero
+
+
+@given(st.floats(-5, 5), st.floats(-5, 5), st.floats(0.1, 1.0))
+def test_path_edge_is_the_distance_from_the_polyline_to_the_obstacle_edge(ox, oy, r):
+    from formctl.guidance.nmpc import _path_edge
+
+    path = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [4.0, 3.0]])  # padded with the goal, as planned
+    dense = np.concatenate([np.linspace(path[0], path[1], 4001), np.linspace(path[1], path[2], 3001)])
+    expected = np.linalg.norm(dense - [ox, oy], axis=1).min() - r
+    got = _path_edge(path[None, None], np.array([[[ox, oy, r]]]))[0, 0, 0]
+    assert got == pytest.approx(expected, abs=2e-3) and got <= expected + 1e-12

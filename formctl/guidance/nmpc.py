@@ -139,6 +139,9 @@ class NmpcState:
         Deadlock rule: steps left, the orbit velocity (m/s) added to the reference, the sense of the
         last orbit (+-1), the tries so far (both 0 once the body moves again), the point it backs
         off to (m; NaN when not yielding) and the formation it yields to.
+    path_edge : ndarray, shape (B, M, L)
+        Clearance of each planned path from each obstacle's edge, m (the planner may thread a
+        passage narrower than the formation's disc, `formctl.guidance.paths.SHRINK`).
     """
 
     paths: np.ndarray
@@ -156,6 +159,18 @@ class NmpcState:
     fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))
     stall: np.ndarray | None = None
     orbit: np.ndarray | None = None
+    path_edge: np.ndarray | None = None
+
+
+def _path_edge(paths: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+    """Clearance of each path ``(B, M, W, 2)`` from each obstacle's edge ``(B, L, 3)``, ``(B, M, L)`` m."""
+    a, b = paths[:, :, :-1], paths[:, :, 1:]  # segments (B, M, S, 2)
+    ab = b - a
+    o = obstacles[:, None, None, :, :2]  # (B, 1, 1, L, 2)
+    t = ((o - a[..., None, :]) * ab[..., None, :]).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12)[..., None]
+    near = a[..., None, :] + np.clip(t, 0.0, 1.0)[..., None] * ab[..., None, :]
+    d = np.linalg.norm(near - o, axis=-1).min(2)  # (B, M, L)
+    return d - obstacles[:, None, :, 2]
 
 
 @dataclass
@@ -199,6 +214,7 @@ class NmpcGuidance:
             plans=np.zeros((b, m, g.horizon, 2)), predicted=np.repeat(fit.centroid[:, :, None], g.horizon + 1, 2),
             warm=[[None] * m for _ in range(b)], age=np.full((b, m), g.horizon, dtype=np.int64),
             velocity=np.zeros((b, m, 2)), stall=np.zeros((b, m), dtype=np.int64), orbit=self._no_rule(b, m),
+            path_edge=_path_edge(paths, world.obstacles),
         )
 
     def command(self, poses: np.ndarray, world: World, state: NmpcState) -> tuple[np.ndarray, NmpcState]:
@@ -230,7 +246,8 @@ class NmpcGuidance:
         near = dist < world.d_group + g.park_clearance
         parked = ((np.linalg.norm(c - world.goals, axis=-1) < 0.5 * world.goal_radius)
                   & (np.linalg.norm(state.velocity, axis=-1) < 1e-2) & ~near.any(-1))
-        obs_gap, ref_edge = self._obstacle_gaps(world, c, ref, inflate)  # (B, M, L)
+        obs_gap = self._obstacle_gaps(world, c, ref, inflate)  # (B, M, L)
+        path_edge = state.path_edge if state.path_edge is not None else _path_edge(state.paths, world.obstacles)
         body = np.zeros((b_n, m_n, 2))
         new_plans, new_pred, age = state.plans.copy(), state.predicted.copy(), state.age + 1
         d_sep = world.d_group + g.group_margin
@@ -250,7 +267,7 @@ class NmpcGuidance:
                 sol = None
                 if g.max_iter > 0 and budget_left:
                     z0 = np.concatenate([c[b, m], state.velocity[b, m]])
-                    o = self._relevant_obstacles(obs_b, obs_gap[b, m], ref_edge[b, m], inflate[m, 0], world.d_safe,
+                    o = self._relevant_obstacles(obs_b, obs_gap[b, m], path_edge[b, m], inflate[m, 0], world.d_safe,
                                                  g.reach, g.max_obstacles)
                     others = self._relevant_others(pred[b], c[b], ref[b, m], m, d_sep + g.reach, g.max_neighbours)
                     n_obs, n_oth = len(o), len(others)
@@ -377,28 +394,26 @@ class NmpcGuidance:
         return out
 
     @staticmethod
-    def _obstacle_gaps(world: World, c: np.ndarray, ref: np.ndarray, inflate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closest approach of each body's position and reference to each inflated obstacle edge, and of
-        the reference alone to each obstacle's edge, both ``(B, M, L)`` m."""
+    def _obstacle_gaps(world: World, c: np.ndarray, ref: np.ndarray, inflate: np.ndarray) -> np.ndarray:
+        """Closest approach of each body's position and reference to each inflated obstacle edge, ``(B, M, L)`` m."""
+        pts = np.concatenate([c[:, :, None], ref], 2)  # (B, M, H+1, 2)
         obs = world.obstacles  # (B, L, 3)
-        d_ref = np.linalg.norm(ref[:, :, :, None] - obs[:, None, None, :, :2], axis=-1).min(2)  # (B, M, L)
-        d_now = np.linalg.norm(c[:, :, None] - obs[:, None, :, :2], axis=-1)
-        edge = obs[:, None, :, 2]
-        return np.minimum(d_ref, d_now) - edge - inflate[None, :, :], d_ref - edge
+        d = np.linalg.norm(pts[:, :, :, None] - obs[:, None, None, :, :2], axis=-1).min(2)  # (B, M, L)
+        return d - obs[:, None, :, 2] - inflate[None, :, :]
 
     @staticmethod
-    def _relevant_obstacles(obs: np.ndarray, gap: np.ndarray, ref_edge: np.ndarray, inflate: float, floor: float,
+    def _relevant_obstacles(obs: np.ndarray, gap: np.ndarray, path_edge: np.ndarray, inflate: float, floor: float,
                             reach: float, n: int) -> np.ndarray:
         """The (at most ``n``) obstacles ``(k, 3)`` within ``reach`` of the body, nearest first, radius inflated.
 
-        The inflation is the formation's disc (``inflate``), but never more than the reference's own
-        clearance (less 5 cm) nor less than ``floor``: where the planned reference threads a gap
-        narrower than the disc (a rigid formation's robots pass where its bounding disc does not),
-        the body may follow it; the filter certifies the robots.
+        The inflation is the formation's disc (``inflate``), but never more than the planned path's
+        own clearance from that obstacle (less 5 cm) nor less than ``floor``: where the planner
+        threaded a passage narrower than the disc (a rigid formation's robots pass where its
+        bounding disc does not), the body may follow it; the filter certifies the robots.
         """
         idx = np.argsort(gap, kind="stable")[:n]
         idx = idx[gap[idx] < reach]
-        grow = np.clip(ref_edge[idx] - 0.05, floor, inflate)
+        grow = np.clip(path_edge[idx] - 0.05, floor, inflate)
         return np.column_stack([obs[idx, :2], obs[idx, 2] + grow])
 
     @staticmethod
