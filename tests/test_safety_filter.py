@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from formctl.builder import PipelineSpec, build_pipeline
@@ -251,6 +251,7 @@ def test_filter_runs_in_a_pipeline_with_a_corrector():
 @pytest.mark.parametrize("make", [make_central_filter, make_decentral_filter])
 @settings(max_examples=40)
 @given(heading=st.floats(-np.pi, np.pi), depth=st.floats(0.001, 0.2))
+@example(heading=1.587890625, depth=0.009765625)  # nearly tangent: found by CI
 def test_fallback_is_reported_exactly_when_no_speed_restores_the_margin(make, heading, depth):
     """A robot ``depth`` inside an obstacle margin needs ``dt v cos(theta) >= gamma depth``: the filter
     says "solved" iff some |v| <= v_max does it (closed form), and otherwise falls back, with slack."""
@@ -266,8 +267,13 @@ def test_fallback_is_reported_exactly_when_no_speed_restores_the_margin(make, he
     assert bool(res.solved[0]) == (reach > need)
     assert bool(res.fallback[0]) == (reach <= need)
     assert (res.slack[0] > 0) == (reach <= need)
-    if reach <= need:  # the best it can do: full speed outward
-        assert res.controls[0, 0, 0] * np.cos(heading) == pytest.approx(world.v_max * abs(np.cos(heading)))
+    if reach <= need:  # the best it can do: outward, at full speed unless nearly tangent
+        outward = res.controls[0, 0, 0] * np.cos(heading)
+        assert outward >= 0.0
+        # Nearly tangent (|cos| < 0.1: a = dt cos ~ 1e-3) the relaxation's finite slack penalty
+        # trades speed against slack (v* = rho a b / (1 + rho a^2) < v_max); elsewhere it is at the bound.
+        if abs(np.cos(heading)) > 0.1:
+            assert outward == pytest.approx(world.v_max * abs(np.cos(heading)))
 
 
 def test_filtered_rollouts_are_seeded_deterministic():
