@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
-settings.register_profile("ci", max_examples=50, deadline=None)
+# CI draws the same examples on every run (a landing is judged on a reproducible run); the dev
+# profile draws new ones each run, which is where edge cases are found and then pinned with
+# @example (as in tests/test_safety_filter.py).
+settings.register_profile("ci", max_examples=50, deadline=None, derandomize=True)
 settings.register_profile("dev", max_examples=30, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 
