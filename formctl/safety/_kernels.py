@@ -86,6 +86,14 @@ def env_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_obs, d
             A[r + 3, i] = -dt * s[i]
             h[r + 3] = ws[3] - r_ws - y[b, i]
             r += 4
+    return row_status(b, v, gamma, vmax, A, h, r, needed, margin)
+
+
+@njit(cache=True)
+def row_status(b, v, gamma, vmax, A, h, r, needed, margin):  # pragma: no cover - compiled
+    """For the first ``r`` rows of ``A, h``: ``needed`` (not implied by the box ``|v| <= vmax``) and
+    ``margin`` (``A v - b`` at environment ``b``'s speeds ``v (B, N)``); returns ``r``."""
+    n = A.shape[1]
     for k in range(r):
         tot = 0.0
         lhs = 0.0

@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from formctl.safety._kernels import row_status
+
 __all__ = ["project_box_rows", "central_qp_kernel"]
 
 
@@ -397,16 +399,7 @@ def _culled_rows(b, x, y, th, v, obs, group, counts, ws, dt, gamma, d_pair, d_ob
                 A[r, i] = As[q]
                 h[r] = hs[q]
                 r += 1
-    for k in range(r):
-        tot = 0.0
-        lhs = 0.0
-        for i in range(n):
-            tot += abs(A[k, i])
-            lhs += A[k, i] * v[b, i]
-        bk = -gamma * h[k]
-        needed[k] = -vmax * tot < bk
-        margin[k] = lhs - bk
-    return r
+    return row_status(b, v, gamma, vmax, A, h, r, needed, margin)
 
 
 @njit(cache=True)
