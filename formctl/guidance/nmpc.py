@@ -247,7 +247,6 @@ class NmpcGuidance:
         parked = ((np.linalg.norm(c - world.goals, axis=-1) < 0.5 * world.goal_radius)
                   & (np.linalg.norm(state.velocity, axis=-1) < 1e-2) & ~near.any(-1))
         obs_gap = self._obstacle_gaps(world, c, ref, inflate)  # (B, M, L)
-        path_edge = state.path_edge if state.path_edge is not None else _path_edge(state.paths, world.obstacles)
         body = np.zeros((b_n, m_n, 2))
         new_plans, new_pred, age = state.plans.copy(), state.predicted.copy(), state.age + 1
         d_sep = world.d_group + g.group_margin
@@ -267,7 +266,7 @@ class NmpcGuidance:
                 sol = None
                 if g.max_iter > 0 and budget_left:
                     z0 = np.concatenate([c[b, m], state.velocity[b, m]])
-                    o = self._relevant_obstacles(obs_b, obs_gap[b, m], path_edge[b, m], inflate[m, 0], world.d_safe,
+                    o = self._relevant_obstacles(obs_b, obs_gap[b, m], state.path_edge[b, m], inflate[m, 0], world.d_safe,
                                                  g.reach, g.max_obstacles)
                     others = self._relevant_others(pred[b], c[b], ref[b, m], m, d_sep + g.reach, g.max_neighbours)
                     n_obs, n_oth = len(o), len(others)
@@ -314,7 +313,7 @@ class NmpcGuidance:
             paths=state.paths, arclength=state.arclength, progress=progress, orientation=state.orientation,
             plans=new_plans, predicted=new_pred, warm=state.warm, age=age, velocity=body,
             solve_times=state.solve_times, failures=state.failures, skipped=state.skipped, fallbacks=state.fallbacks,
-            stall=stall, orbit=orbit,
+            stall=stall, orbit=orbit, path_edge=state.path_edge,
         )
         return u, nxt
 

@@ -261,6 +261,8 @@ class BodyNmpc:
                 warm_start_mult_bound_push=1e-6)))
         self.stride = nx + nu
         self._u_index = np.concatenate([k * self.stride + nx + np.arange(2) for k in range(h)])
+        self._weights = np.full(h, g.q)  # tracking weight of each stage (the last one terminal)
+        self._weights[-1] = g.q_terminal
         self._free = self._free_solution_maps()
         # Rows of g, stage by stage (see the loop above): [x_0 - z0 (stage 0)], gap (4), speed,
         # obstacles (L), others (K), box (4), slack bounds (L + K when any).
@@ -270,8 +272,6 @@ class BodyNmpc:
         bounds = starts + nx + 1 + n_obstacles + n_others + 4
         self._obs_slack_rows = (bounds[:, None] + np.arange(n_obstacles)).ravel()
         self._oth_slack_rows = (bounds[:, None] + n_obstacles + np.arange(n_others)).ravel()
-        self._weights = np.full(h, g.q)
-        self._weights[-1] = g.q_terminal
 
     def _free_solution_maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Linear maps of the body problem with every constraint dropped (slacks at zero).
@@ -280,9 +280,7 @@ class BodyNmpc:
         (``L`` lower-triangular ones, ``D`` the first difference): its minimiser is
         ``v = G ref - s p0 + c v_prev``; returns ``G (H, H)``, ``s (H,)`` and ``c (H,)``.
         """
-        g, h, dt = self.gains, self.h, self.dt
-        w = np.full(h, g.q)
-        w[-1] = g.q_terminal
+        g, h, dt, w = self.gains, self.h, self.dt, self._weights
         low = np.tril(np.ones((h, h)))
         diff = np.eye(h) - np.eye(h, k=-1)
         hess = dt**2 * low.T @ (w[:, None] * low) + g.r_v * np.eye(h) + g.r_d * diff.T @ diff
