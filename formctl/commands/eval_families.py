@@ -107,11 +107,6 @@ def _cost(spec: dict[str, Any], size: int, episodes: int) -> float:
         30.0 if spec["guidance"] == "nmpc" else 1.0)
 
 
-def _cached(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """A finished cell's episodes (never dispatched)."""
-    return episodes
-
-
 def run_families(args: argparse.Namespace) -> tuple[FamilyTable, dict[str, CellResult]]:
     """Run (or resume) every cell of the per-family evaluation and write the table into ``args.out``.
 
@@ -136,7 +131,9 @@ def run_families(args: argparse.Namespace) -> tuple[FamilyTable, dict[str, CellR
     out = Path(args.out)
     t0 = time.perf_counter()
     rows: list[FamilyRow] = []
-    cells: list[Cell] = []
+    keys: list[str] = []
+    todo: list[Cell] = []
+    results: dict[str, CellResult] = {}  # finished cells are reused, never dispatched
     for name, size in families:
         n = DEFAULT_SIZES[name] if size is None else size
         source = f"family:{name}:{n}"
@@ -150,10 +147,11 @@ def run_families(args: argparse.Namespace) -> tuple[FamilyTable, dict[str, CellR
                           "overwrite": args.overwrite}
                 eps = None if args.overwrite else finished_episodes(
                     out / folder, cell_config(spec, source, args.episodes, int(args.seed), args.horizon))
+                keys.append(folder)
                 if eps is not None:
-                    cells.append(Cell(folder, _cached, {"episodes": eps}))
+                    results[folder] = CellResult(folder, eps)
                 else:
-                    cells.append(Cell(folder, evaluate_cell, kwargs, cost=_cost(spec, n, args.episodes)))
+                    todo.append(Cell(folder, evaluate_cell, kwargs, cost=_cost(spec, n, args.episodes)))
                 row.cells[col.key] = Row(name=col.key, condition=cond, spec=spec)
                 row.folders[col.key] = folder
             rows.append(row)
@@ -161,10 +159,8 @@ def run_families(args: argparse.Namespace) -> tuple[FamilyTable, dict[str, CellR
     def log(msg: str) -> None:
         print(msg, file=sys.stderr)
 
-    results = {c.key: CellResult(c.key, c.kwargs["episodes"]) for c in cells if c.func is _cached}
     if results:
-        log(f"eval --families: {len(results)} of {len(cells)} cells already finished in {out}, reused")
-    todo = [c for c in cells if c.func is not _cached]
+        log(f"eval --families: {len(results)} of {len(keys)} cells already finished in {out}, reused")
     results.update(run_cells(todo, progress=not args.no_progress, desc="families", log=log, **executor_kwargs(args)))
     for row in rows:
         for key, folder in row.folders.items():
@@ -178,11 +174,11 @@ def run_families(args: argparse.Namespace) -> tuple[FamilyTable, dict[str, CellR
     meta = {"target": args.target, "guidance": args.guidance, "families": [f"{r}:{DEFAULT_SIZES[r] if s is None else s}"
                                                                            for r, s in families],
             "conditions": conds, "episodes_per_family": args.episodes, "seed": int(args.seed),
-            "horizon": args.horizon, "cells": len(cells), "reused": len(cells) - len(todo), "failed": failed,
+            "horizon": args.horizon, "cells": len(keys), "reused": len(keys) - len(todo), "failed": failed,
             "wall_time_s": round(time.perf_counter() - t0, 3)}
     table = FamilyTable(columns, rows, with_violations=args.filter != "none", meta=meta)
     table.write(out, "families")
-    return table, {k: results[k] for k in (c.key for c in cells)}
+    return table, {k: results[k] for k in keys}
 
 
 def main(args: argparse.Namespace) -> int:
