@@ -1,6 +1,7 @@
 """Training: log contract, exact resumption after a kill, atomic checkpoints, CLI, and (slow) learning."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import torch
 from formctl.cli import main as cli
 from formctl.errors import CheckpointError, ConfigError
 from formctl.rl.env import EnvConfig
-from formctl.rl.residual import load_checkpoint_file, load_corrector
+from formctl.rl.residual import load_checkpoint_file, load_corrector, shipped_path
 from formctl.rl.td3 import Agent, AlgoConfig, ReplayBuffer
 from formctl.rl.train import TrainConfig, goal_radius_at, train
 
@@ -228,3 +229,36 @@ def test_sigkill_mid_training_then_resume_reproduces_the_uninterrupted_run(tmp_p
             assert torch.equal(t, b["agent"][key][name]), (key, name)
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
     assert strip(_lines(full / "log.jsonl")) == strip(_lines(cut / "log.jsonl"))
+
+
+def test_init_from_a_policy_starts_the_actor_there_and_the_critics_fresh(tmp_path):
+    shipped = load_corrector(shipped_path("td3"))
+    algo = AlgoConfig.preset("td3", warmup=60, batch_size=32, buffer_size=20_000, actor_warmup=10_000)
+    cfg = replace(tiny(episodes=4), algo=algo, init_actor="residual-td3")
+    train(cfg, tmp_path / "ft", progress=False)
+    ckpt = load_checkpoint_file(tmp_path / "ft" / "checkpoint.pt")
+    assert ckpt["config"]["init_actor"] == "residual-td3"
+    # only critic updates ran (actor_warmup): the actor and its target are still the shipped actor
+    for key in ("actor", "actor_target"):
+        for name, t in shipped.actor.state_dict().items():
+            assert torch.equal(ckpt["agent"][key][name], t), (key, name)
+    torch.manual_seed(cfg.seed)  # the run's own initialisation (TrainingRun seeds torch with cfg.seed)
+    fresh = Agent(algo).critics.state_dict()
+    trained = ckpt["agent"]["critics"]
+    assert any(not torch.equal(trained[k], fresh[k]) for k in fresh)  # the critics learned from scratch
+    # the same file by path gives the same start
+    cfg2 = replace(cfg, init_actor=str(tmp_path / "ft" / "checkpoint.pt"))
+    train(cfg2, tmp_path / "ft2", progress=False)
+    again = load_checkpoint_file(tmp_path / "ft2" / "checkpoint.pt")["agent"]["actor"]
+    assert all(torch.equal(again[k], t) for k, t in shipped.actor.state_dict().items())
+
+
+def test_init_from_refuses_another_architecture_or_a_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="--hidden 128,128"):
+        train(tiny(init_actor="residual-td3"), tmp_path / "a", progress=False)  # tiny() has 16,16 layers
+    algo = AlgoConfig.preset("td3", warmup=60, batch_size=32, buffer_size=20_000)
+    with pytest.raises(ConfigError, match="--residual-scale 1.0"):
+        train(replace(tiny(env=EnvConfig(horizon=25, residual_scale=0.5)), algo=algo, init_actor="residual-td3"),
+              tmp_path / "b", progress=False)
+    with pytest.raises(CheckpointError, match="no such checkpoint file"):
+        train(replace(tiny(), algo=algo, init_actor=str(tmp_path / "missing.pt")), tmp_path / "c", progress=False)

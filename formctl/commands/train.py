@@ -19,7 +19,7 @@ FREE_KEYS = ("episodes", "curriculum_fraction", "max_minutes")
 FLAGS = {"num_envs": "--batch", "algo.algo": "--algo", "algo.hidden": "--hidden", "seed": "--seed",
          "algo.warmup": "--warmup", "env.guidance": "--guidance", "env.filter": "--filter", "scenarios": "--scenarios",
          "eval_scenarios": "--eval-scenarios", "randomize_mismatch": "--randomize-mismatch",
-         "randomize_noise": "--randomize-noise", "phase_in": "--no-phase-in"}
+         "randomize_noise": "--randomize-noise", "phase_in": "--no-phase-in", "init_actor": "--init-from"}
 _DEFAULTS: dict[str, object] = {}
 
 
@@ -36,6 +36,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--residual-scale", type=float, default=1.0, help="residual bound as a fraction of (v_max, omega_max)")
     p.add_argument("--action-l2", type=float, default=0.0, help="weight of mean(a^2) in the actor loss")
     p.add_argument("--actor-warmup", type=int, default=0, help="critic-only updates before the actor learns")
+    p.add_argument("--init-from", default=None, metavar="POLICY",
+                   help="start the actor from this policy file, training checkpoint or shipped policy "
+                        "(residual-td3, residual-ddpg, residual-td3-virtual) to fine-tune it; the critics start "
+                        "fresh (give --actor-warmup)")
     p.add_argument("--warmup", type=int, default=5000, help="random-action transitions before updates")
     p.add_argument("--hidden", default="128,128", help="hidden layer widths, comma-separated")
     p.add_argument("--updates-per-step", type=int, default=1, help="gradient updates per batched step")
@@ -163,7 +167,7 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - TrainConfig (imported l
         eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every, save_buffer=not args.no_buffer,
         max_minutes=args.minutes, scenarios=args.scenarios, phase_in=not args.no_phase_in,
         randomize_mismatch=args.randomize_mismatch, randomize_noise=args.randomize_noise,
-        eval_scenarios=args.eval_scenarios,
+        eval_scenarios=args.eval_scenarios, init_actor=args.init_from,
     )
 
 

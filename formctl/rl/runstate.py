@@ -18,7 +18,7 @@ import torch
 from formctl.errors import ConfigError
 from formctl.rl.env import FormationVecEnv
 from formctl.rl.mixture import episode_dynamics, source_scenario, source_seed, sub_batch_sizes
-from formctl.rl.residual import CHECKPOINT_FORMAT, FORMAT_VERSION
+from formctl.rl.residual import CHECKPOINT_FORMAT, FORMAT_VERSION, load_corrector, shipped_path
 from formctl.rl.td3 import Agent, GaussianNoise, OUNoise, ReplayBuffer
 from formctl.rl.trainconfig import TrainConfig, goal_radius_at
 from formctl.scenario import ScenarioConfig
@@ -84,6 +84,8 @@ class TrainingRun:
         self.cfg = cfg
         torch.manual_seed(cfg.seed)  # network initialisation
         self.agent = Agent(cfg.algo)
+        if cfg.init_actor is not None:
+            self._init_actor(cfg.init_actor)
         self.buffer = ReplayBuffer(cfg.algo.buffer_size)
         self.rng = np.random.default_rng([2, cfg.seed])
         self.torch_gen = torch.Generator().manual_seed(cfg.seed + 1)
@@ -110,6 +112,21 @@ class TrainingRun:
         self.loss_acc = [0.0, 0, 0.0, 0]  # critic sum, count, actor sum, count since the last log line
         self.best = {"success_rate": -1.0, "mean_reward": -np.inf}
         self.wall = 0.0
+
+    def _init_actor(self, path: str) -> None:
+        """Start the actor and its target from the actor of the policy file ``path`` (or a shipped name)."""
+        shipped = {"residual-td3": "td3", "residual-ddpg": "ddpg", "residual-td3-virtual": "td3_virtual"}
+        policy = load_corrector(shipped_path(shipped[path]) if path in shipped else path)
+        hidden = tuple(int(w) for w in policy.actor.kwargs["hidden"])
+        if hidden != tuple(self.cfg.algo.hidden):
+            raise ConfigError(f"--init-from: {path} has hidden layers {','.join(map(str, hidden))}, the run "
+                              f"{','.join(map(str, self.cfg.algo.hidden))}; give --hidden {','.join(map(str, hidden))}")
+        if policy.residual_scale != self.cfg.env.residual_scale:
+            raise ConfigError(f"--init-from: {path} bounds its residual at {policy.residual_scale}, the run at "
+                              f"{self.cfg.env.residual_scale}; give --residual-scale {policy.residual_scale}")
+        state = policy.actor.state_dict()
+        self.agent.actor.load_state_dict(state)
+        self.agent.actor_target.load_state_dict(state)
 
     @property
     def env(self) -> FormationVecEnv:

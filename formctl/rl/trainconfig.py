@@ -21,7 +21,7 @@ __all__ = ["TrainConfig", "training_scenario_seed", "goal_radius_at", "NEW_DEFAU
 #: Settings written to ``config.json`` only when they differ from these defaults.
 NEW_DEFAULTS: dict[str, Any] = {
     "scenarios": (("random", 1.0),), "phase_in": True, "randomize_mismatch": 0.0, "randomize_noise": 0.0,
-    "eval_scenarios": ("random",),
+    "eval_scenarios": ("random",), "init_actor": None,
 }
 
 
@@ -69,6 +69,11 @@ class TrainConfig:
     eval_scenarios : tuple of str
         Sources of the periodic evaluation (``"train"``: the training sources); with several,
         ``best.pt`` is selected on the mean success (then reward) over them.
+    init_actor : str or None
+        A policy file (or a training ``checkpoint.pt``) whose actor starts the run, as the actor
+        and its target, instead of a random initialisation (fine-tuning); the critics start
+        fresh, so give ``algo.actor_warmup`` critic-only updates. Its hidden sizes and residual
+        bound must be the run's. Used when the run starts, not on resume.
     """
 
     algo: AlgoConfig = field(default_factory=AlgoConfig)
@@ -91,6 +96,7 @@ class TrainConfig:
     randomize_mismatch: float = 0.0
     randomize_noise: float = 0.0
     eval_scenarios: tuple[str, ...] = NEW_DEFAULTS["eval_scenarios"]
+    init_actor: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("episodes", "num_envs", "eval_every", "eval_episodes", "checkpoint_every"):
@@ -114,6 +120,8 @@ class TrainConfig:
             raise ConfigError("train.randomize_noise: the disturbance is already on in every episode (env.noise); "
                               "give one of --noise and --randomize-noise")
         object.__setattr__(self, "phase_in", bool(self.phase_in))
+        if self.init_actor is not None:
+            object.__setattr__(self, "init_actor", str(self.init_actor))
 
     @staticmethod
     def _eval_sources(value: Any, scenarios: tuple[tuple[str, float], ...]) -> tuple[str, ...]:
