@@ -262,3 +262,17 @@ def test_init_from_refuses_another_architecture_or_a_missing_file(tmp_path):
               tmp_path / "b", progress=False)
     with pytest.raises(CheckpointError, match="no such checkpoint file"):
         train(replace(tiny(), algo=algo, init_actor=str(tmp_path / "missing.pt")), tmp_path / "c", progress=False)
+
+
+@pytest.mark.parametrize("value", ["0", "-1e-4", "nan", "inf"])
+def test_cli_refuses_a_bad_actor_learning_rate(tmp_path, capsys, value):
+    rc = cli(["train", "--episodes", "2", "--out", str(tmp_path / "r"), f"--actor-lr={value}", "--no-progress"])
+    assert rc == 2
+    assert "--actor-lr" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "checkpoint.pt").exists()
+
+
+def test_actor_learning_rate_reaches_the_optimiser():
+    cfg = AlgoConfig.preset("ddpg", actor_lr=3e-5)
+    assert Agent(cfg).actor_opt.param_groups[0]["lr"] == 3e-5
+    assert Agent(AlgoConfig.preset("td3")).actor_opt.param_groups[0]["lr"] == 3e-4

@@ -40,6 +40,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="start the actor from this policy file, training checkpoint or shipped policy "
                         "(residual-td3, residual-ddpg, residual-td3-virtual) to fine-tune it; the critics start "
                         "fresh (give --actor-warmup)")
+    p.add_argument("--actor-lr", type=float, default=None,
+                   help="actor learning rate (default: the algorithm's, 3e-4; lower it to fine-tune)")
     p.add_argument("--warmup", type=int, default=5000, help="random-action transitions before updates")
     p.add_argument("--hidden", default="128,128", help="hidden layer widths, comma-separated")
     p.add_argument("--updates-per-step", type=int, default=1, help="gradient updates per batched step")
@@ -161,6 +163,7 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - TrainConfig (imported l
     algo = AlgoConfig.preset(
         args.algo, warmup=args.warmup, hidden=hidden, updates_per_step=args.updates_per_step,
         actor_warmup=args.actor_warmup, action_l2=args.action_l2, buffer_size=args.buffer_size,
+        **({} if args.actor_lr is None else {"actor_lr": args.actor_lr}),
     )
     return TrainConfig(
         algo=algo, env=env, episodes=args.episodes, num_envs=args.batch, seed=args.seed, eval_every=args.eval_every,

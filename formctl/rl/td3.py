@@ -86,6 +86,10 @@ class AlgoConfig:
             raise ConfigError("algo: need policy_delay >= 1, batch_size >= 1 and buffer_size >= batch_size")
         if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:
             raise ConfigError(f"algo: need 0 < gamma < 1 and 0 < tau <= 1, got {self.gamma}, {self.tau}")
+        for key, flag in (("actor_lr", "--actor-lr"), ("critic_lr", "algo.critic_lr")):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"{flag}: must be a finite learning rate > 0, got {value}")
 
     @classmethod
     def td3(cls, **overrides: Any) -> AlgoConfig:
