@@ -123,3 +123,69 @@ def test_proximity_fade_is_off_at_contact_and_ignores_the_own_formation():
 def test_bad_proximity_ramp_is_refused():
     with pytest.raises(ConfigError, match="gate.ramp"):
         ProximityFadeGate(ConstantGate(1.0), 0.0)
+    for bad in (-0.5, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="gate.lookahead"):
+            ProximityFadeGate(ConstantGate(1.0), 1.0, bad)
+
+
+def _hand_margins(poses, world):
+    """Every robot's margins to every obstacle and every other formation's robot, by hand (dict of lists)."""
+    p, group = poses[0, :, :2], world.formations.group
+    out = {}
+    for i in range(world.n_robots):
+        obs = [np.linalg.norm(p[i] - o[:2]) - o[2] - world.d_safe for o in world.obstacles[0]]
+        rob = [np.linalg.norm(p[i] - p[j]) - world.d_min for j in range(world.n_robots) if group[j] != group[i]]
+        out[i] = obs + rob
+    return out
+
+
+@given(st.integers(0, 11), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(0.2, 2.0), st.floats(0.1, 3.0))
+def test_lookahead_extrapolates_shrinking_margins_and_never_gives_more_residual(robot, dx, dy, ramp, lookahead):
+    # Two calls: the start, then one robot moved by (dx, dy) * dt. Every margin that shrank is
+    # extrapolated `lookahead` s at its rate; the result is never above the stateless gate's.
+    before = WORLD.start.copy()
+    after = before.copy()
+    after[0, robot, :2] += np.array([dx, dy]) * WORLD.dt
+    gate = ProximityFadeGate(ConstantGate(1.0), ramp, lookahead)
+    first = gate.gate(before, WORLD)
+    np.testing.assert_array_equal(first, ProximityFadeGate(ConstantGate(1.0), ramp).gate(before, WORLD))
+    lam = gate.gate(after, WORLD)
+    stateless = ProximityFadeGate(ConstantGate(1.0), ramp).gate(after, WORLD)
+    assert np.all(lam <= stateless + 1e-12)
+    m0, m1 = _hand_margins(before, WORLD), _hand_margins(after, WORLD)
+    steps = lookahead / WORLD.dt
+    for i in range(WORLD.n_robots):
+        predicted = [b + steps * min(b - a, 0.0) for a, b in zip(m0[i], m1[i])]
+        expected = np.clip(min(min(m1[i]), *predicted) / ramp, 0.0, 1.0)
+        assert lam[0, i] == pytest.approx(expected, abs=1e-9)
+
+
+def test_lookahead_on_a_robot_driving_at_an_obstacle_and_reset():
+    # Robot 0 alone in front of obstacle 0, 2 m of margin, driving at it at 1 m/s: with 1 s of
+    # look-ahead its predicted margin is 1 m, lambda = 1 / 2 with a 2 m ramp (0 + 1 when stateless).
+    from dataclasses import replace
+
+    world = replace(WORLD, obstacles=WORLD.obstacles[:, :1])
+    o = world.obstacles[0, 0]
+    poses = world.start.copy()
+    poses[0, :, :2] += 100.0  # every other robot far away
+    edge = o[2] + world.d_safe
+    poses[0, 0, :2] = o[:2] + [edge + 2.0 + world.dt, 0.0]
+    gate = ProximityFadeGate(ConstantGate(1.0), 2.0, 1.0)
+    assert gate.gate(poses, world)[0, 0] == pytest.approx(1.0)
+    poses[0, 0, 0] -= world.dt  # 1 m/s for one step: margin 2.0 m
+    assert gate.gate(poses, world)[0, 0] == pytest.approx(0.5)
+    gate.reset()  # a new run: no rate known yet
+    assert gate.gate(poses, world)[0, 0] == pytest.approx(1.0)
+    # moving away is not extrapolated
+    poses[0, 0, 0] += 2 * world.dt
+    assert gate.gate(poses, world)[0, 0] == pytest.approx(1.0)
+    # another batch size starts afresh instead of mixing environments
+    two = build_world([paper_scenario(), paper_scenario()])
+    assert gate.gate(two.start, two).shape == (2, two.n_robots)
+
+
+def test_no_regret_gate_has_the_lookahead_by_default():
+    prox = no_regret_gate(ResidualGate()).base.base
+    assert isinstance(prox, ProximityFadeGate) and prox.ramp == 1.0 and prox.lookahead == 1.0
+    assert no_regret_gate(ResidualGate(), lookahead=0.0).base.base.lookahead == 0.0

@@ -2,20 +2,24 @@
 
 formctl's extension to the paper (off in the paper preset). A residual trained on one
 distribution of layouts can, on another, keep a formation orbiting its goal or pushing against
-a blockage that the guidance alone would clear. Two composable gates bound that regret:
+a blockage that the guidance alone would clear. Three composable gates bound that regret:
 
 * `GoalFadeGate` multiplies a base gate by a ramp that reaches 0 inside the goal region, so the
   last metres are the guidance law's (a converging law then settles instead of orbiting);
 * `ProximityFadeGate` multiplies a base gate by a ramp that reaches 0 as a robot comes within
   ``d_safe`` of an obstacle's edge or ``d_min`` of a robot of another formation, so contacts
-  are approached under the guidance law's own repulsion, not the residual's;
+  are approached under the guidance law's own repulsion, not the residual's; with a look-ahead
+  it also extrapolates the margins shrinking over the last step, so that a pair closing fast is
+  handed over early;
 * `ProgressMonitorGate` watches every formation's distance to its goal and switches the residual
   off for a formation (for the rest of the episode) when, over a window, it stops making the
   progress the guidance law is designed to make.
 
-Both are `formctl.pipeline.Gate` stages (``gate(poses, world) -> lambda (B, N)``); the monitor
-keeps a little state per environment and formation, cleared by ``reset()`` (which
-`formctl.pipeline.Pipeline.reset` calls at the start of every run).
+All are `formctl.pipeline.Gate` stages (``gate(poses, world) -> lambda (B, N)``); the monitor
+and the look-ahead keep a little state per environment (the monitor's goal distances, the last
+margins), cleared by ``reset()`` (which `formctl.pipeline.Pipeline.reset` calls at the start of
+every run). They expect one call per control step; the training environments, whose
+environments restart one by one, refuse ``no-regret``.
 """
 
 from __future__ import annotations
@@ -70,45 +74,72 @@ class GoalFadeGate:
             reset()
 
 
-@dataclass(frozen=True)
+@dataclass
 class ProximityFadeGate:
-    """``lambda = base * clip(clearance / ramp, 0, 1)`` per robot.
+    """``lambda = base * clip(min(clearance, predicted) / ramp, 0, 1)`` per robot.
 
     ``clearance`` is the robot's smallest margin: ``||p - o_l|| - r_l - d_safe`` to every obstacle
     and ``||p - p_j|| - d_min`` to every robot ``j`` of another formation (its own formation's
-    geometry is the projection's job), metres.
+    geometry is the projection's job), metres. ``predicted`` is each of those margins
+    extrapolated ``lookahead`` seconds at the rate it shrank over the last step (growing margins
+    are not extrapolated): a pair closing fast is handed to the guidance law early enough for
+    its repulsion to act, while pairs passing side by side keep the residual.
 
     Parameters
     ----------
     base : Gate
     ramp : float
         Margin at which the residual is fully on, metres; at zero margin it is off.
+    lookahead : float
+        Seconds over which shrinking margins are extrapolated (0: the margin itself only; then
+        the gate is stateless).
     """
 
     base: Gate
     ramp: float = 0.5
+    lookahead: float = 0.0
     name: str = "proximity-fade"
+    _previous: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.ramp) and self.ramp > 0):
             raise ConfigError(f"gate.ramp: must be a finite distance > 0 (m), got {self.ramp}")
+        if not (np.isfinite(self.lookahead) and self.lookahead >= 0):
+            raise ConfigError(f"gate.lookahead: must be a finite time >= 0 (s), got {self.lookahead}")
+
+    @staticmethod
+    def margins(poses: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
+        """Obstacle margins ``(B, N, L)`` and other-formation robot margins ``(B, N, N)``, metres (inf: not counted)."""
+        p = poses[..., :2]
+        obs = np.linalg.norm(p[:, :, None] - world.obstacles[:, None, :, :2], axis=-1) \
+            - world.obstacles[:, None, :, 2] - world.d_safe
+        group = world.formations.group
+        rob = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1) - world.d_min
+        rob = np.where(group[:, None] == group[None, :], np.inf, rob)
+        return obs, rob
 
     def gate(self, poses: np.ndarray, world: World) -> np.ndarray:
         """``lambda`` per robot, ``(B, N)`` in [0, 1]."""
-        p = poses[..., :2]
-        clearance = np.full(p.shape[:2], np.inf)
-        if world.obstacles.shape[1]:
-            d = np.linalg.norm(p[:, :, None] - world.obstacles[:, None, :, :2], axis=-1)
-            clearance = (d - world.obstacles[:, None, :, 2]).min(-1) - world.d_safe
-        group = world.formations.group
-        if world.formations.n_formations > 1:
-            d = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
-            d = np.where(group[:, None] == group[None, :], np.inf, d)
-            clearance = np.minimum(clearance, d.min(-1) - world.d_min)
+        obs, rob = self.margins(poses, world)
+        clearance = np.full(poses.shape[:2], np.inf)
+        for m in (obs, rob):
+            if m.shape[-1]:
+                clearance = np.minimum(clearance, m.min(-1))
+        if self.lookahead > 0:
+            prev = self._previous
+            if prev is not None and prev[0].shape == obs.shape and prev[1].shape == rob.shape:
+                steps = self.lookahead / world.dt
+                for now, before in ((obs, prev[0]), (rob, prev[1])):
+                    if now.shape[-1]:
+                        with np.errstate(invalid="ignore"):  # inf - inf: a pair that is not counted
+                            shrink = np.nan_to_num(np.minimum(now - before, 0.0), nan=0.0)
+                        clearance = np.minimum(clearance, (now + steps * shrink).min(-1))
+            self._previous = (obs, rob)
         return self.base.gate(poses, world) * np.clip(clearance / self.ramp, 0.0, 1.0)
 
     def reset(self) -> None:
-        """Reset the base gate's state, if it has any."""
+        """Forget the last margins; reset the base gate's state, if it has any."""
+        self._previous = None
         reset = getattr(self.base, "reset", None)
         if reset is not None:
             reset()
@@ -182,7 +213,7 @@ class ProgressMonitorGate:
 
 
 def no_regret_gate(base: Gate, *, fade: float = 1.0, window: int = 50, min_progress: float = 0.25,
-                   settle: float = 0.3, proximity: float | None = 1.0) -> ProgressMonitorGate:
+                   settle: float = 0.3, proximity: float | None = 1.0, lookahead: float = 1.0) -> ProgressMonitorGate:
     """The full safeguard: the progress monitor over the goal fade over the proximity fade over ``base``.
 
     Parameters
@@ -195,6 +226,9 @@ def no_regret_gate(base: Gate, *, fade: float = 1.0, window: int = 50, min_progr
         `ProgressMonitorGate` parameters (steps, m, m).
     proximity : float or None
         `ProximityFadeGate` ramp, metres (None: no proximity fade).
+    lookahead : float
+        `ProximityFadeGate` look-ahead, seconds: margins shrinking over the last step are
+        extrapolated this far (0: the current margins only).
     """
-    inner = base if proximity is None else ProximityFadeGate(base, proximity)
+    inner = base if proximity is None else ProximityFadeGate(base, proximity, lookahead)
     return ProgressMonitorGate(GoalFadeGate(inner, fade), window, min_progress, settle)
