@@ -18,7 +18,7 @@ from formctl.registry import CHECKPOINT_LOADER, CONTROLLERS, FILTERS, GUIDANCE, 
 __all__ = ["PipelineSpec", "build_pipeline", "make_gate", "PROJECTION_MODES", "FILTER_MODES", "GATE_MODES"]
 
 PROJECTION_MODES = ("state", "safe-state", "control", "off")
-GATE_MODES = ("min-rule", "none", "goal-fade", "no-regret")
+GATE_MODES = ("min-rule", "none", "goal-fade", "fade", "no-regret")
 FILTER_MODES = ("none", "central", "decentral")
 
 
@@ -45,8 +45,10 @@ class PipelineSpec:
         The paper's Gaussian disturbance.
     gate : str
         ``min-rule`` (the paper's adaptive gate), ``none`` (lambda = 1), or formctl's no-regret
-        safeguards over the min rule: ``goal-fade`` (the residual fades out near the goal) and
-        ``no-regret`` (goal fade plus the progress monitor; `formctl.safety.safeguard`).
+        safeguards over the min rule: ``goal-fade`` (the residual fades out near the goal),
+        ``fade`` (goal fade and proximity fade, stateless: usable in training) and ``no-regret``
+        (goal fade, proximity fade with a 1 s look-ahead and the progress monitor;
+        `formctl.safety.safeguard`).
     gate_scale, lambda_min : float
         Gate parameters (m, dimensionless).
     """
@@ -92,13 +94,15 @@ class PipelineSpec:
 def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2) -> Gate:
     """The gate named ``name`` (one of `GATE_MODES`), over the min rule with ``scale`` (m) and ``lambda_min``."""
     from formctl.safety.gate import ConstantGate, ResidualGate
-    from formctl.safety.safeguard import GoalFadeGate, no_regret_gate
+    from formctl.safety.safeguard import GoalFadeGate, ProximityFadeGate, no_regret_gate
 
     if name == "none":
         return ConstantGate(1.0)
     base = ResidualGate(scale, lambda_min)
     if name == "goal-fade":
         return GoalFadeGate(base)
+    if name == "fade":
+        return GoalFadeGate(ProximityFadeGate(base, 1.0))
     if name == "no-regret":
         return no_regret_gate(base)
     if name != "min-rule":

@@ -59,7 +59,7 @@ class Controller:
         the `formctl.pipeline.Corrector` protocol. ``None``: guidance only.
     gate : str or Gate
         ``min-rule`` (the paper's adaptive gate, Eq. 9), ``none`` (lambda = 1), the no-regret
-        safeguards ``goal-fade`` and ``no-regret`` (`formctl.safety.safeguard`), or a `Gate`;
+        safeguards ``goal-fade``, ``fade`` and ``no-regret`` (`formctl.safety.safeguard`), or a `Gate`;
         used only with a corrector.
     filter : str or SafetyFilter, optional
         ``central``, ``decentral``, ``none``/``None``, or an object with the `SafetyFilter`

@@ -189,3 +189,25 @@ def test_no_regret_gate_has_the_lookahead_by_default():
     prox = no_regret_gate(ResidualGate()).base.base
     assert isinstance(prox, ProximityFadeGate) and prox.ramp == 1.0 and prox.lookahead == 1.0
     assert no_regret_gate(ResidualGate(), lookahead=0.0).base.base.lookahead == 0.0
+
+
+def test_fade_gate_is_the_stateless_goal_and_proximity_fade():
+    gate = make_gate("fade")
+    assert isinstance(gate, GoalFadeGate) and isinstance(gate.base, ProximityFadeGate)
+    assert gate.base.lookahead == 0.0 and gate.base.ramp == 1.0 and isinstance(gate.base.base, ResidualGate)
+    poses = _at_distance(WORLD, np.full((1, 3), 3.0))
+    expected = GoalFadeGate(ProximityFadeGate(ResidualGate(), 1.0)).gate(poses, WORLD)
+    np.testing.assert_array_equal(gate.gate(poses, WORLD), expected)
+    np.testing.assert_array_equal(gate.gate(poses, WORLD), expected)  # no state: the same again
+
+
+def test_training_environments_take_fade_and_refuse_no_regret():
+    pytest.importorskip("torch")
+    from formctl.rl.env import EnvConfig, FormationVecEnv
+
+    env = FormationVecEnv(EnvConfig(gate="fade", horizon=5), [random_scenario(1)], [1])
+    env.observe()
+    res = env.step(np.zeros((1, env.n_robots, 2), dtype=np.float32))
+    assert np.all(np.isfinite(res.reward))
+    with pytest.raises(ConfigError, match="goal-fade or fade"):
+        EnvConfig(gate="no-regret")

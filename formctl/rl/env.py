@@ -95,7 +95,7 @@ class EnvConfig:
             raise ConfigError(f"env.reward: unknown weight(s) {', '.join(sorted(unknown))}")
         Mismatch(**self.mismatch)  # validates the keys and values
         if self.gate == "no-regret":  # its monitor keeps per-episode state, which individual env resets would mix
-            raise ConfigError("env.gate: 'no-regret' keeps per-episode state; train with min-rule or goal-fade and "
+            raise ConfigError("env.gate: 'no-regret' keeps per-episode state; train with min-rule, goal-fade or fade and "
                               "add the progress monitor at evaluation")
 
     def spec(self) -> PipelineSpec:
