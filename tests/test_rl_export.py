@@ -98,7 +98,9 @@ def test_numpy_policy_is_the_torch_actor_on_any_batch_shape():
     obs = np.random.default_rng(0).normal(0, 5, (3, 4, 5, 18)).astype(np.float32)
     with torch.no_grad():
         ref = pol.actor(torch.from_numpy(obs)).double().numpy()
-    np.testing.assert_allclose(npol.action(obs), ref, rtol=0, atol=1e-6)
+    # TOL, not less: float32 sums of 128 terms in another order (torch's CPU kernels depend on the
+    # vector units; without AVX-512 two of these 120 entries differ by 1.2e-6)
+    np.testing.assert_allclose(npol.action(obs), ref, rtol=0, atol=TOL)
     assert npol.action(obs[0, 0, 0]).shape == (2,)
     with pytest.raises(ConfigError, match="last axis 18"):
         npol.action(obs[..., :17])
