@@ -46,8 +46,8 @@ class PipelineSpec:
     gate : str
         ``min-rule`` (the paper's adaptive gate), ``none`` (lambda = 1), or formctl's no-regret
         safeguards over the min rule: ``goal-fade`` (the residual fades out near the goal),
-        ``fade`` (goal fade and proximity fade, stateless: usable in training) and ``no-regret``
-        (goal fade, proximity fade with a 1 s look-ahead and the progress monitor;
+        ``fade`` (the proximity fade, stateless: usable in training) and ``no-regret`` (the
+        progress monitor over the proximity fade with a 1 s look-ahead;
         `formctl.safety.safeguard`).
     gate_scale, lambda_min : float
         Gate parameters (m, dimensionless).
@@ -102,7 +102,7 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2) -> Gate:
     if name == "goal-fade":
         return GoalFadeGate(base)
     if name == "fade":
-        return GoalFadeGate(ProximityFadeGate(base, 1.0))
+        return ProximityFadeGate(base, 1.0)
     if name == "no-regret":
         return no_regret_gate(base)
     if name != "min-rule":

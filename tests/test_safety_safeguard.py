@@ -81,9 +81,11 @@ def test_named_gates_and_the_monitor_reset_between_runs():
     a = simulate(world, pipe, rng=make_rngs([0, 1]), horizon=120)
     b = simulate(world, pipe, rng=make_rngs([0, 1]), horizon=120)  # same objects: the monitor must start fresh
     np.testing.assert_array_equal(a.poses, b.poses)
-    assert isinstance(no_regret_gate(ResidualGate()).base, GoalFadeGate)
-    assert isinstance(no_regret_gate(ResidualGate()).base.base, ProximityFadeGate)
-    assert isinstance(no_regret_gate(ResidualGate(), proximity=None).base.base, ResidualGate)
+    gate = no_regret_gate(ResidualGate())
+    assert gate.settle == 0.0 and isinstance(gate.base, ProximityFadeGate) and isinstance(gate.base.base, ResidualGate)
+    assert isinstance(no_regret_gate(ResidualGate(), proximity=None).base, ResidualGate)
+    faded = no_regret_gate(ResidualGate(), fade=1.0)
+    assert isinstance(faded.base, GoalFadeGate) and isinstance(faded.base.base, ProximityFadeGate)
 
 
 def test_paper_preset_keeps_the_paper_gate():
@@ -186,17 +188,17 @@ def test_lookahead_on_a_robot_driving_at_an_obstacle_and_reset():
 
 
 def test_no_regret_gate_has_the_lookahead_by_default():
-    prox = no_regret_gate(ResidualGate()).base.base
+    prox = no_regret_gate(ResidualGate()).base
     assert isinstance(prox, ProximityFadeGate) and prox.ramp == 1.0 and prox.lookahead == 1.0
-    assert no_regret_gate(ResidualGate(), lookahead=0.0).base.base.lookahead == 0.0
+    assert no_regret_gate(ResidualGate(), lookahead=0.0).base.lookahead == 0.0
 
 
-def test_fade_gate_is_the_stateless_goal_and_proximity_fade():
+def test_fade_gate_is_the_stateless_proximity_fade():
     gate = make_gate("fade")
-    assert isinstance(gate, GoalFadeGate) and isinstance(gate.base, ProximityFadeGate)
-    assert gate.base.lookahead == 0.0 and gate.base.ramp == 1.0 and isinstance(gate.base.base, ResidualGate)
+    assert isinstance(gate, ProximityFadeGate)
+    assert gate.lookahead == 0.0 and gate.ramp == 1.0 and isinstance(gate.base, ResidualGate)
     poses = _at_distance(WORLD, np.full((1, 3), 3.0))
-    expected = GoalFadeGate(ProximityFadeGate(ResidualGate(), 1.0)).gate(poses, WORLD)
+    expected = ProximityFadeGate(ResidualGate(), 1.0).gate(poses, WORLD)
     np.testing.assert_array_equal(gate.gate(poses, WORLD), expected)
     np.testing.assert_array_equal(gate.gate(poses, WORLD), expected)  # no state: the same again
 
@@ -211,3 +213,16 @@ def test_training_environments_take_fade_and_refuse_no_regret():
     assert np.all(np.isfinite(res.reward))
     with pytest.raises(ConfigError, match="goal-fade or fade"):
         EnvConfig(gate="no-regret")
+
+
+def test_no_regret_keeps_the_residual_to_the_goal_and_ends_an_orbit():
+    # Formation 0 circles its goal 0.3 m away (outside the 0.18 m radius), the others approach.
+    gate = no_regret_gate(ConstantGate(1.0), proximity=None)
+    group = WORLD.formations.group
+    far = np.linspace(6.0, 3.0, 60)
+    for k in range(60):
+        lam = gate.gate(_at_distance(WORLD, np.array([[0.3, far[k], far[k]]])), WORLD)
+        if k < 50:  # near the goal but within the window: still the residual's (no settle region)
+            assert np.all(lam[0, group == 0] == 1.0), k
+    assert np.all(lam[0, group == 0] == 0.0)  # no progress over 50 steps: handed to the guidance
+    assert np.all(lam[0, group != 0] == 1.0)

@@ -5,7 +5,8 @@ distribution of layouts can, on another, keep a formation orbiting its goal or p
 a blockage that the guidance alone would clear. Three composable gates bound that regret:
 
 * `GoalFadeGate` multiplies a base gate by a ramp that reaches 0 inside the goal region, so the
-  last metres are the guidance law's (a converging law then settles instead of orbiting);
+  last metres are the guidance law's (a converging law then settles instead of orbiting; the
+  ``goal-fade`` and ``fade`` gates, not part of ``no-regret``);
 * `ProximityFadeGate` multiplies a base gate by a ramp that reaches 0 as a robot comes within
   ``d_safe`` of an obstacle's edge or ``d_min`` of a robot of another formation, so contacts
   are approached under the guidance law's own repulsion, not the residual's; with a look-ahead
@@ -13,7 +14,7 @@ a blockage that the guidance alone would clear. Three composable gates bound tha
   handed over early;
 * `ProgressMonitorGate` watches every formation's distance to its goal and switches the residual
   off for a formation (for the rest of the episode) when, over a window, it stops making the
-  progress the guidance law is designed to make.
+  progress the guidance law is designed to make (which also ends an orbit around the goal).
 
 All are `formctl.pipeline.Gate` stages (``gate(poses, world) -> lambda (B, N)``); the monitor
 and the look-ahead keep a little state per environment (the monitor's goal distances, the last
@@ -164,14 +165,15 @@ class ProgressMonitorGate:
     min_progress : float
         Metres the goal distance must shrink over ``window`` steps.
     settle : float
-        Within ``goal_radius + settle`` of the goal the monitor always hands over (metres):
-        settling is the guidance's job.
+        Within ``goal_radius + settle`` of the goal the monitor always hands over (metres; 0: only
+        at the goal). A settle region makes the last metres the guidance's, which costs success
+        where the guidance cannot settle by itself (goals near walls and obstacles).
     """
 
     base: Gate
     window: int = 50
     min_progress: float = 0.25
-    settle: float = 0.3
+    settle: float = 0.0
     name: str = "progress-monitor"
     _history: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
     _off: np.ndarray | None = field(default=None, init=False, repr=False)
@@ -212,16 +214,22 @@ class ProgressMonitorGate:
         return np.where(self._off[:, world.formations.group], 0.0, lam)
 
 
-def no_regret_gate(base: Gate, *, fade: float = 1.0, window: int = 50, min_progress: float = 0.25,
-                   settle: float = 0.3, proximity: float | None = 1.0, lookahead: float = 1.0) -> ProgressMonitorGate:
-    """The full safeguard: the progress monitor over the goal fade over the proximity fade over ``base``.
+def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, min_progress: float = 0.25,
+                   settle: float = 0.0, proximity: float | None = 1.0, lookahead: float = 1.0) -> ProgressMonitorGate:
+    """The safeguard of ``--gate no-regret``: the progress monitor over the proximity fade over ``base``.
+
+    The defaults leave the last metres to the residual: handing them to the guidance law (a goal
+    fade, or a monitor that hands over within ``settle`` of the goal radius) cost success where
+    the guidance cannot settle by itself (goals near walls and obstacles: docs/rl.md), while a
+    formation that orbits its goal instead of settling is caught by the stall rule.
 
     Parameters
     ----------
     base : Gate
         E.g. `formctl.safety.gate.ResidualGate` (the paper's min rule).
-    fade : float
-        `GoalFadeGate` ramp width, metres.
+    fade : float or None
+        `GoalFadeGate` ramp width, metres, between the monitor and the proximity fade (None: no
+        goal fade).
     window, min_progress, settle
         `ProgressMonitorGate` parameters (steps, m, m).
     proximity : float or None
@@ -230,5 +238,7 @@ def no_regret_gate(base: Gate, *, fade: float = 1.0, window: int = 50, min_progr
         `ProximityFadeGate` look-ahead, seconds: margins shrinking over the last step are
         extrapolated this far (0: the current margins only).
     """
-    inner = base if proximity is None else ProximityFadeGate(base, proximity, lookahead)
-    return ProgressMonitorGate(GoalFadeGate(inner, fade), window, min_progress, settle)
+    inner: Gate = base if proximity is None else ProximityFadeGate(base, proximity, lookahead)
+    if fade is not None:
+        inner = GoalFadeGate(inner, fade)
+    return ProgressMonitorGate(inner, window, min_progress, settle)
