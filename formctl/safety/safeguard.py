@@ -6,9 +6,10 @@ a blockage that the guidance alone would clear. Three composable gates bound tha
 
 * `GoalFadeGate` multiplies a base gate by a ramp that reaches 0 inside the goal region, so the
   last metres are the guidance law's (a converging law then settles instead of orbiting; the
-  ``goal-fade`` and ``fade`` gates, not part of ``no-regret``);
-* `ProximityFadeGate` multiplies a base gate by a ramp that reaches 0 as a robot comes within
-  ``d_safe`` of an obstacle's edge or ``d_min`` of a robot of another formation, so contacts
+  ``goal-fade`` gate, not part of ``no-regret``);
+* `ProximityFadeGate` (the ``fade`` gate without look-ahead, part of ``no-regret`` with it)
+  multiplies a base gate by a ramp that reaches 0 as a robot comes within ``d_safe`` of an
+  obstacle's edge or ``d_min`` of a robot of another formation, so contacts
   are approached under the guidance law's own repulsion, not the residual's; with a look-ahead
   it also extrapolates the margins shrinking over the last step, so that a pair closing fast is
   handed over early;
