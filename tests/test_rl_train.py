@@ -262,6 +262,8 @@ def test_init_from_refuses_another_architecture_or_a_missing_file(tmp_path):
               tmp_path / "b", progress=False)
     with pytest.raises(CheckpointError, match="no such checkpoint file"):
         train(replace(tiny(), algo=algo, init_actor=str(tmp_path / "missing.pt")), tmp_path / "c", progress=False)
+    with pytest.raises(ConfigError, match="not a trained policy"):
+        train(replace(tiny(), algo=algo, init_actor="random"), tmp_path / "d", progress=False)
 
 
 @pytest.mark.parametrize("value", ["0", "-1e-4", "nan", "inf"])

@@ -16,9 +16,10 @@ import numpy as np
 import torch
 
 from formctl.errors import ConfigError
+from formctl.registry import CONTROLLERS, resolve
 from formctl.rl.env import FormationVecEnv
 from formctl.rl.mixture import episode_dynamics, source_scenario, source_seed, sub_batch_sizes
-from formctl.rl.residual import CHECKPOINT_FORMAT, FORMAT_VERSION, load_corrector, shipped_path
+from formctl.rl.residual import CHECKPOINT_FORMAT, FORMAT_VERSION, ResidualPolicy, load_corrector
 from formctl.rl.td3 import Agent, GaussianNoise, OUNoise, ReplayBuffer
 from formctl.rl.trainconfig import TrainConfig, goal_radius_at
 from formctl.scenario import ScenarioConfig
@@ -114,9 +115,10 @@ class TrainingRun:
         self.wall = 0.0
 
     def _init_actor(self, path: str) -> None:
-        """Start the actor and its target from the actor of the policy file ``path`` (or a shipped name)."""
-        shipped = {"residual-td3": "td3", "residual-ddpg": "ddpg", "residual-td3-virtual": "td3_virtual"}
-        policy = load_corrector(shipped_path(shipped[path]) if path in shipped else path)
+        """Start the actor and its target from the actor of the policy file ``path`` (or a registered name)."""
+        policy = resolve("controller", path) if path in CONTROLLERS else load_corrector(path)
+        if not isinstance(policy, ResidualPolicy):
+            raise ConfigError(f"--init-from: {path!r} is not a trained policy (no actor to start from)")
         hidden = tuple(int(w) for w in policy.actor.kwargs["hidden"])
         if hidden != tuple(self.cfg.algo.hidden):
             raise ConfigError(f"--init-from: {path} has hidden layers {','.join(map(str, hidden))}, the run "
