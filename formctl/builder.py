@@ -12,7 +12,7 @@ from typing import Any
 
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
-from formctl.pipeline import Gate, Pipeline, UnicyclePlant
+from formctl.pipeline import Gate, Pipeline, Projection, UnicyclePlant
 from formctl.registry import CHECKPOINT_LOADER, CONTROLLERS, FILTERS, GUIDANCE, PROJECTIONS, load_target, resolve
 
 __all__ = ["PipelineSpec", "build_pipeline", "make_gate", "PROJECTION_MODES", "FILTER_MODES", "GATE_MODES"]
@@ -47,8 +47,7 @@ class PipelineSpec:
         ``min-rule`` (the paper's adaptive gate), ``none`` (lambda = 1), or formctl's no-regret
         safeguards over the min rule: ``goal-fade`` (the residual fades out near the goal),
         ``fade`` (the proximity fade, stateless: usable in training) and ``no-regret`` (the
-        progress monitor over the proximity fade with a 1 s look-ahead;
-        `formctl.safety.safeguard`).
+        clearance shield over the re-arming progress monitor; `formctl.safety.safeguard`).
     gate_scale, lambda_min : float
         Gate parameters (m, dimensionless).
     """
@@ -91,8 +90,12 @@ class PipelineSpec:
         return asdict(self)
 
 
-def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2) -> Gate:
-    """The gate named ``name`` (one of `GATE_MODES`), over the min rule with ``scale`` (m) and ``lambda_min``."""
+def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection: Projection | None = None) -> Gate:
+    """The gate named ``name`` (one of `GATE_MODES`), over the min rule with ``scale`` (m) and ``lambda_min``.
+
+    ``projection`` is the loop's state projection, which the ``no-regret`` gate's clearance
+    shield runs in its prediction (None: robots are predicted on their own).
+    """
     from formctl.safety.gate import ConstantGate, ResidualGate
     from formctl.safety.safeguard import GoalFadeGate, ProximityFadeGate, no_regret_gate
 
@@ -104,7 +107,7 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2) -> Gate:
     if name == "fade":
         return ProximityFadeGate(base, 1.0)
     if name == "no-regret":
-        return no_regret_gate(base)
+        return no_regret_gate(base, projection=projection)
     if name != "min-rule":
         raise ConfigError(f"--gate: unknown gate {name!r}; choose from {', '.join(GATE_MODES)}")
     return base
@@ -125,7 +128,6 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
             corrector = resolve("controller", spec.controller)
         else:
             corrector = load_target(CHECKPOINT_LOADER, "--controller", path=spec.controller)
-        gate = make_gate(spec.gate, spec.gate_scale, spec.lambda_min)
     safety_filter = None
     if spec.filter != "none":
         opts = {} if spec.solver is None else {"solver": spec.solver}
@@ -136,6 +138,8 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
         projection = resolve("projection", spec.projection, alpha=spec.alpha)
     elif spec.projection == "control":
         terms = (resolve("projection", "control", alpha=spec.alpha),)
+    if corrector is not None:
+        gate = make_gate(spec.gate, spec.gate_scale, spec.lambda_min, projection)
     plant = UnicyclePlant(GaussianDisturbance() if spec.noise else None)
     return Pipeline(
         guidance=guidance,

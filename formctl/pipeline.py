@@ -25,6 +25,7 @@ __all__ = [
     "Guidance",
     "Corrector",
     "Gate",
+    "ActionGate",
     "ControlTerm",
     "SafetyFilter",
     "FilterResult",
@@ -76,6 +77,19 @@ class Gate(Protocol):
 
     def gate(self, poses: np.ndarray, world: World) -> np.ndarray:
         """``lambda`` per robot, ``(B, N)`` in [lambda_min, 1]."""
+        ...
+
+
+@runtime_checkable
+class ActionGate(Protocol):
+    """A gate that also sees the controls: ``lambda`` from the guidance's ``u_guide`` and the residual.
+
+    `Pipeline.control` calls ``gate_actions`` instead of ``gate`` on a gate that has it (e.g.
+    `formctl.safety.safeguard.ClearanceShieldGate`, which predicts where both would lead).
+    """
+
+    def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
+        """``lambda`` per robot, ``(B, N)``, given ``u_guide`` and ``u_res`` ``(B, N, 2)`` (m/s, rad/s)."""
         ...
 
 
@@ -328,7 +342,12 @@ class Pipeline:
                 t1 = t2
             else:
                 u_res = residual
-            lam = self.gate.gate(poses, world) if self.gate is not None else np.ones(poses.shape[:2])
+            if self.gate is None:
+                lam = np.ones(poses.shape[:2])
+            elif isinstance(self.gate, ActionGate):
+                lam = self.gate.gate_actions(poses, world, u_g, u_res)
+            else:
+                lam = self.gate.gate(poses, world)
             u = u_g + lam[..., None] * u_res
             t2 = clock()
             timings["gate"] = t2 - t1

@@ -10,7 +10,13 @@ from formctl.errors import ConfigError
 from formctl.generators import paper_scenario, random_scenario
 from formctl.kabsch import centroids
 from formctl.safety.gate import ConstantGate, ResidualGate
-from formctl.safety.safeguard import GoalFadeGate, ProgressMonitorGate, ProximityFadeGate, no_regret_gate
+from formctl.safety.safeguard import (
+    ClearanceShieldGate,
+    GoalFadeGate,
+    ProgressMonitorGate,
+    ProximityFadeGate,
+    no_regret_gate,
+)
 from formctl.simulator import make_rngs, simulate
 from formctl.world import build_world
 
@@ -58,6 +64,39 @@ def test_progress_monitor_hands_back_a_stalled_formation_and_only_it():
     assert gate.switched_off is None and np.all(gate.gate(_at_distance(WORLD, dist), WORLD)[0, group != 1] == 1.0)
 
 
+def test_rearmed_monitor_hands_a_formation_back_and_forth_one_window_at_a_time():
+    """Off after a stalled window; on again only after a whole window stalled under the guidance."""
+    window = 10
+    once = ProgressMonitorGate(ConstantGate(1.0), window=window, min_progress=0.25)
+    rearmed = ProgressMonitorGate(ConstantGate(1.0), window=window, min_progress=0.25, rearm=True)
+    group = WORLD.formations.group
+    dist = np.array([[5.0, 5.0, 5.0]])
+    states = []
+    for k in range(4 * window + 4):
+        # formation 0 always stalls; formation 2 stalls until step 15, then approaches
+        dist = dist - np.array([[0.0, 0.1, 0.0 if k < 15 else 0.1]])
+        poses = _at_distance(WORLD, dist)
+        lam_once, lam = once.gate(poses, WORLD), rearmed.gate(poses, WORLD)
+        states.append(lam[0, group == 0][0])
+        assert np.all(lam_once[0, group == 0] == (1.0 if k < window else 0.0))
+        assert np.all(lam[0, group == 1] == 1.0)
+    # formation 0: on for steps 0..window-1, off for the next window + 1 calls, then on again, ...
+    switches = [k for k in range(1, len(states)) if states[k] != states[k - 1]]
+    assert switches == [window + k * (window + 1) for k in range(4)]
+    # formation 2 made progress under the guidance after its hand-over: it stays off
+    assert np.all(lam[0, group == 2] == 0.0)
+    np.testing.assert_array_equal(rearmed.switched_off, [[False, False, True]])  # 0 was just handed back
+
+
+def test_rearmed_monitor_keeps_a_formation_that_reached_its_goal_off():
+    gate = ProgressMonitorGate(ConstantGate(1.0), window=5, rearm=True)
+    group = WORLD.formations.group
+    at_goal = _at_distance(WORLD, np.array([[0.05, 3.0, 3.0]]))
+    for _ in range(30):  # it sits still at the goal: a stall, but the guidance settled it
+        lam = gate.gate(at_goal, WORLD)
+    assert np.all(lam[0, group == 0] == 0.0)
+
+
 def test_progress_monitor_hands_over_inside_the_settle_region():
     gate = ProgressMonitorGate(ConstantGate(1.0), window=100, settle=0.3)
     lam = gate.gate(_at_distance(WORLD, np.array([[0.4, 3.0, 3.0]])), WORLD)
@@ -74,7 +113,7 @@ def test_bad_monitor_parameters_are_refused(kwargs, field):
 
 
 def test_named_gates_and_the_monitor_reset_between_runs():
-    assert isinstance(make_gate("no-regret"), ProgressMonitorGate)
+    assert isinstance(make_gate("no-regret"), ClearanceShieldGate)
     assert isinstance(make_gate("goal-fade"), GoalFadeGate)
     pipe = build_pipeline(PipelineSpec(controller="random", gate="no-regret"))
     world = build_world([random_scenario(s) for s in (1, 2)])
@@ -82,10 +121,15 @@ def test_named_gates_and_the_monitor_reset_between_runs():
     b = simulate(world, pipe, rng=make_rngs([0, 1]), horizon=120)  # same objects: the monitor must start fresh
     np.testing.assert_array_equal(a.poses, b.poses)
     gate = no_regret_gate(ResidualGate())
-    assert gate.settle == 0.0 and isinstance(gate.base, ProximityFadeGate) and isinstance(gate.base.base, ResidualGate)
-    assert isinstance(no_regret_gate(ResidualGate(), proximity=None).base, ResidualGate)
-    faded = no_regret_gate(ResidualGate(), fade=1.0)
+    assert isinstance(gate, ClearanceShieldGate) and (gate.horizon, gate.ramp, gate.projection) == (1.0, 1.0, None)
+    monitor = gate.base
+    assert isinstance(monitor, ProgressMonitorGate) and monitor.settle == 0.0 and monitor.rearm
+    assert isinstance(monitor.base, ResidualGate)
+    assert isinstance(no_regret_gate(ResidualGate(), shield=None), ProgressMonitorGate)
+    faded = no_regret_gate(ResidualGate(), fade=1.0, proximity=1.0).base
     assert isinstance(faded.base, GoalFadeGate) and isinstance(faded.base.base, ProximityFadeGate)
+    # the pipeline's shield predicts with the pipeline's own state projection
+    assert pipe.gate.projection is pipe.projection and pipe.projection is not None
 
 
 def test_paper_preset_keeps_the_paper_gate():
@@ -187,10 +231,10 @@ def test_lookahead_on_a_robot_driving_at_an_obstacle_and_reset():
     assert gate.gate(two.start, two).shape == (2, two.n_robots)
 
 
-def test_no_regret_gate_has_the_lookahead_by_default():
-    prox = no_regret_gate(ResidualGate()).base
+def test_no_regret_gate_takes_the_proximity_fade_with_its_lookahead_on_request():
+    prox = no_regret_gate(ResidualGate(), proximity=1.0).base.base
     assert isinstance(prox, ProximityFadeGate) and prox.ramp == 1.0 and prox.lookahead == 1.0
-    assert no_regret_gate(ResidualGate(), lookahead=0.0).base.lookahead == 0.0
+    assert no_regret_gate(ResidualGate(), proximity=1.0, lookahead=0.0).base.base.lookahead == 0.0
 
 
 def test_fade_gate_is_the_stateless_proximity_fade():
@@ -226,3 +270,96 @@ def test_no_regret_keeps_the_residual_to_the_goal_and_ends_an_orbit():
             assert np.all(lam[0, group == 0] == 1.0), k
     assert np.all(lam[0, group == 0] == 0.0)  # no progress over 50 steps: handed to the guidance
     assert np.all(lam[0, group != 0] == 1.0)
+
+
+def _lone_robot_at_obstacle(gap: float):
+    """WORLD with obstacle 0 only, every robot 100 m away but robot 0, which faces the obstacle ``gap`` m from its margin."""
+    from dataclasses import replace
+
+    world = replace(WORLD, obstacles=WORLD.obstacles[:, :1])
+    o = world.obstacles[0, 0]
+    poses = world.start.copy()
+    poses[0, :, :2] += 100.0
+    poses[0, 0] = (o[0] + o[2] + world.d_safe + gap, o[1], np.pi)  # heading -x, at the obstacle
+    return world, poses
+
+
+@given(st.floats(0.0, 0.6), st.floats(0.05, 2.0), st.integers(1, 8))
+def test_shield_prediction_is_the_closed_form_straight_line(v, horizon, substeps):
+    world, poses = _lone_robot_at_obstacle(3.0)
+    shield = ClearanceShieldGate(ConstantGate(1.0), horizon=horizon, substeps=substeps)
+    controls = np.zeros((1, world.n_robots, 2))
+    controls[0, 0, 0] = v
+    clearance = shield.predicted_clearance(poses, controls, world)
+    # driving straight at the obstacle: the smallest margin is the last one, 3 m - v * horizon
+    assert clearance[0, 0] == pytest.approx(3.0 - min(v, world.v_max) * horizon, abs=1e-9)
+
+
+def test_shield_cuts_a_residual_toward_a_contact_and_keeps_one_away_from_it():
+    world, poses = _lone_robot_at_obstacle(0.3)
+    shield = ClearanceShieldGate(ConstantGate(1.0))
+    group = world.formations.group
+    u_g = np.zeros((1, world.n_robots, 2))
+    toward, away = np.zeros_like(u_g), np.zeros_like(u_g)
+    toward[0, 0, 0], away[0, 0, 0] = 0.3, -0.3
+    lam = shield.gate_actions(poses, world, u_g, toward)
+    assert np.all(lam[0, group == 0] == 0.0) and np.all(lam[0, group != 0] == 1.0)  # the whole formation
+    assert np.all(shield.gate_actions(poses, world, u_g, away) == 1.0)
+    # beyond the ramp along the whole prediction a residual may close in
+    far_world, far = _lone_robot_at_obstacle(3.0)
+    assert np.all(shield.gate_actions(far, far_world, u_g, toward) == 1.0)
+
+
+@given(st.integers(0, 2**32 - 1), st.floats(0.2, 2.0))
+def test_shield_keeps_a_formation_only_where_its_predicted_clearance_is_no_worse(seed, ramp):
+    rng = np.random.default_rng(seed)
+    poses = WORLD.start.copy()
+    poses[..., :2] += rng.normal(0.0, 1.5, poses[..., :2].shape)
+    bounds = np.array([WORLD.v_max, WORLD.omega_max])
+    u_g = rng.uniform(-1, 1, poses.shape[:2] + (2,)) * bounds
+    u_res = rng.uniform(-1, 1, poses.shape[:2] + (2,)) * bounds
+    base = rng.uniform(0.2, 1.0, poses.shape[:2])
+
+    class Fixed:
+        def gate(self, poses, world):
+            return base
+
+    shield = ClearanceShieldGate(Fixed(), ramp=ramp)
+    lam = shield.gate_actions(poses, WORLD, u_g, u_res)
+    alone = shield.predicted_clearance(poses, u_g, WORLD)
+    corrected = shield.predicted_clearance(poses, u_g + base[..., None] * u_res, WORLD)
+    for m in range(WORLD.formations.n_formations):
+        robots = WORLD.formations.group == m
+        keep = corrected[0, robots].min() >= min(alone[0, robots].min(), ramp)
+        np.testing.assert_array_equal(lam[0, robots], base[0, robots] if keep else 0.0)
+    # no residual, nothing to cut
+    np.testing.assert_array_equal(shield.gate_actions(poses, WORLD, u_g, np.zeros_like(u_res)), base)
+
+
+def test_pipeline_hands_the_shield_the_controls():
+    from formctl.pipeline import ActionGate, Pipeline
+
+    world, poses = _lone_robot_at_obstacle(0.3)
+
+    class Toward:
+        name = "toward"
+
+        def residual(self, poses, world, u_guide):
+            out = np.zeros(poses.shape[:2] + (2,))
+            out[..., 0] = 0.3
+            return out
+
+    pipe = build_pipeline(PipelineSpec(controller="zero"))
+    shielded = Pipeline(pipe.guidance, Toward(), ClearanceShieldGate(ConstantGate(1.0)))
+    assert isinstance(shielded.gate, ActionGate)
+    _, _, record = shielded.control(poses, world, shielded.reset(world, poses))
+    assert np.all(record.lam[0, world.formations.group == 0] == 0.0)
+    np.testing.assert_array_equal(record.u_proposed, record.u_guide + record.lam[..., None] * record.u_res)
+
+
+@pytest.mark.parametrize("kwargs,field", [(dict(horizon=0.0), "horizon"), (dict(horizon=np.inf), "horizon"),
+                                          (dict(ramp=-1.0), "ramp"), (dict(ramp=np.nan), "ramp"),
+                                          (dict(substeps=0), "substeps"), (dict(substeps=2.0), "substeps")])
+def test_bad_shield_parameters_are_refused(kwargs, field):
+    with pytest.raises(ConfigError, match=f"gate.{field}"):
+        ClearanceShieldGate(ConstantGate(1.0), **kwargs)

@@ -30,12 +30,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from formctl.dynamics import clip_controls, unicycle_step
 from formctl.errors import ConfigError
 from formctl.kabsch import centroids
-from formctl.pipeline import Gate
+from formctl.pipeline import Gate, Projection
 from formctl.world import World
 
-__all__ = ["GoalFadeGate", "ProximityFadeGate", "ProgressMonitorGate", "no_regret_gate"]
+__all__ = ["GoalFadeGate", "ProximityFadeGate", "ProgressMonitorGate", "ClearanceShieldGate", "no_regret_gate"]
 
 
 def _goal_distance(poses: np.ndarray, world: World) -> np.ndarray:
@@ -177,7 +178,10 @@ class ProgressMonitorGate:
     settle: float = 0.0
     name: str = "progress-monitor"
     _history: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
+    rearm: bool = False
     _off: np.ndarray | None = field(default=None, init=False, repr=False)
+    _since: np.ndarray | None = field(default=None, init=False, repr=False)
+    _home: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
@@ -191,6 +195,8 @@ class ProgressMonitorGate:
         """Forget the history: a new run starts with the residual on everywhere."""
         self._history = []
         self._off = None
+        self._since = None
+        self._home = None
         reset = getattr(self.base, "reset", None)
         if reset is not None:
             reset()
@@ -204,42 +210,169 @@ class ProgressMonitorGate:
         """``lambda`` per robot, ``(B, N)``: the base gate's, 0 for handed-back formations."""
         dist = _goal_distance(poses, world)
         if self._off is None or self._off.shape != dist.shape:
-            self._history, self._off = [], np.zeros(dist.shape, dtype=bool)
+            self._history, self._off, self._since = [], np.zeros(dist.shape, dtype=bool), None
         self._history.append(dist)
+        if self._since is None or self._since.shape != dist.shape:
+            self._since = np.zeros(dist.shape, dtype=np.int64)
+            self._home = np.zeros(dist.shape, dtype=bool)
+        self._since += 1
         if len(self._history) > self.window:
             old = self._history.pop(0)
-            stalled = (old - dist < self.min_progress) & (dist > world.goal_radius + self.settle)
-            self._off |= stalled
-        self._off |= dist <= world.goal_radius + self.settle
+            stalled = (old - dist < self.min_progress) & (dist > world.goal_radius + self.settle) \
+                & (self._since > self.window) & ~self._home
+            if not self.rearm:
+                stalled &= ~self._off
+            self._off ^= stalled
+            self._since[stalled] = 0
+        home = dist <= world.goal_radius + self.settle
+        self._home |= home
+        self._off |= home
         lam = self.base.gate(poses, world)
         return np.where(self._off[:, world.formations.group], 0.0, lam)
 
+@dataclass
+class ClearanceShieldGate:
+    """Keep a formation's residual only where it leaves the formation's predicted clearance no worse.
+
+    Every call predicts each robot's path ``horizon`` seconds ahead twice, holding the control
+    constant (the unicycle of Eq. (1) in ``substeps`` steps, each followed by ``projection`` when
+    one is given): under the guidance law's ``u_g`` and under the gated proposal
+    ``u_g + lambda * u_res``. A formation's clearance along a prediction is the smallest margin
+    any of its robots meets on it: ``||p - o_l|| - r_l - d_safe`` to an obstacle, ``||p - p_j|| -
+    d_min`` to a robot of another formation (`ProximityFadeGate.margins`), metres. A formation
+    keeps ``lambda`` where its clearance under the proposal is at least ``min(clearance under the
+    guidance, ramp)``; otherwise its robots get ``lambda = 0`` for that step.
+
+    The decision is per formation, not per robot, and the prediction runs the loop's state
+    projection, because the projection moves a formation rigidly: a robot whose own residual is
+    off is still carried into a contact by its formation mates' (seen on grid crossings). A
+    residual that steers away from an obstacle is kept, however close the obstacle is.
+
+    It is a `formctl.pipeline.ActionGate`: `formctl.pipeline.Pipeline.control` hands it the
+    guidance's controls and the residual. Stateless apart from ``base``.
+
+    Parameters
+    ----------
+    base : Gate
+        The gate whose ``lambda`` is kept or zeroed (e.g. the progress monitor over the min rule).
+    horizon : float
+        Prediction length, seconds.
+    ramp : float
+        Clearance beyond which a formation's residual is never cut, metres.
+    substeps : int
+        Euler steps of the prediction.
+    projection : Projection or None
+        The state projection the loop applies after the plant (`formctl.builder.build_pipeline`
+        passes its own); ``None`` predicts each robot on its own.
+    """
+
+    base: Gate
+    horizon: float = 1.0
+    ramp: float = 1.0
+    substeps: int = 5
+    projection: Projection | None = None
+    name: str = "clearance-shield"
+
+    def __post_init__(self) -> None:
+        for key, unit in (("horizon", "time > 0 (s)"), ("ramp", "distance > 0 (m)")):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"gate.{key}: must be a finite {unit}, got {value}")
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ConfigError(f"gate.substeps: must be a positive number of steps, got {self.substeps!r}")
+
+    def reset(self) -> None:
+        """Reset the base gate's state, if it has any."""
+        reset = getattr(self.base, "reset", None)
+        if reset is not None:
+            reset()
+
+    def gate(self, poses: np.ndarray, world: World) -> np.ndarray:
+        """The base gate's ``lambda`` ``(B, N)``: without the controls there is nothing to predict."""
+        return self.base.gate(poses, world)
+
+    def predicted_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World) -> np.ndarray:
+        """Smallest margin of every robot along its ``horizon``-second prediction, ``(B, N)`` metres.
+
+        Parameters
+        ----------
+        poses : ndarray, shape (B, N, 3)
+            Current poses (m, rad).
+        controls : ndarray, shape (B, N, 2)
+            Controls held over the horizon (m/s, rad/s; clipped to the bounds first).
+        world : World
+        """
+        u = clip_controls(controls, world.v_max, world.omega_max)
+        h = self.horizon / self.substeps
+        p = poses
+        worst = np.full(poses.shape[:2], np.inf)
+        for _ in range(self.substeps):
+            p = unicycle_step(p, u, h)
+            if self.projection is not None:
+                p = self.projection.project(p, world)
+            for m in ProximityFadeGate.margins(p, world):
+                if m.shape[-1]:
+                    worst = np.minimum(worst, m.min(-1))
+        return worst
+
+    def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
+        """``lambda`` per robot, ``(B, N)``: the base gate's, 0 in formations the residual would bring closer to contact.
+
+        Parameters
+        ----------
+        poses : ndarray, shape (B, N, 3)
+        world : World
+        u_guide, u_res : ndarray, shape (B, N, 2)
+            The guidance law's controls and the residual before the gate (m/s, rad/s).
+        """
+        lam = self.base.gate(poses, world)
+        group = world.formations.group
+        shape = (poses.shape[0], world.formations.n_formations)
+        alone = np.full(shape, np.inf)
+        np.minimum.at(alone, (slice(None), group), self.predicted_clearance(poses, u_guide, world))
+        corrected = np.full(shape, np.inf)
+        np.minimum.at(corrected, (slice(None), group),
+                      self.predicted_clearance(poses, u_guide + lam[..., None] * u_res, world))
+        keep = corrected >= np.minimum(alone, self.ramp)
+        return np.where(keep[:, group], lam, 0.0)
+
 
 def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, min_progress: float = 0.25,
-                   settle: float = 0.0, proximity: float | None = 1.0, lookahead: float = 1.0) -> ProgressMonitorGate:
-    """The safeguard of ``--gate no-regret``: the progress monitor over the proximity fade over ``base``.
+                   settle: float = 0.0, rearm: bool = True, proximity: float | None = None, lookahead: float = 1.0,
+                   shield: float | None = 1.0, ramp: float = 1.0, projection: Projection | None = None) -> Gate:
+    """The safeguard of ``--gate no-regret``: the clearance shield over the re-arming progress monitor over ``base``.
 
     The defaults leave the last metres to the residual: handing them to the guidance law (a goal
     fade, or a monitor that hands over within ``settle`` of the goal radius) cost success where
-    the guidance cannot settle by itself (goals near walls and obstacles: docs/rl.md), while a
-    formation that orbits its goal instead of settling is caught by the stall rule.
+    the guidance cannot settle by itself (goals near walls and obstacles), while a formation that
+    orbits its goal instead of settling is caught by the stall rule. The re-arming monitor gives
+    the residual back to a formation that stalls under the guidance too (a deadlock the
+    guidance does not clear by itself). The clearance shield replaced the proximity fade of
+    earlier versions: it cuts a residual only where it would bring a formation closer to a
+    contact than the guidance alone, so it keeps residuals that steer away from obstacles
+    (the ablation is in docs/rl.md).
 
     Parameters
     ----------
     base : Gate
         E.g. `formctl.safety.gate.ResidualGate` (the paper's min rule).
     fade : float or None
-        `GoalFadeGate` ramp width, metres, between the monitor and the proximity fade (None: no
-        goal fade).
-    window, min_progress, settle
-        `ProgressMonitorGate` parameters (steps, m, m).
+        `GoalFadeGate` ramp width, metres, inside the monitor (None: no goal fade).
+    window, min_progress, settle, rearm
+        `ProgressMonitorGate` parameters (steps, m, m, bool).
     proximity : float or None
-        `ProximityFadeGate` ramp, metres (None: no proximity fade).
+        `ProximityFadeGate` ramp, metres, inside the monitor (None: no proximity fade).
     lookahead : float
-        `ProximityFadeGate` look-ahead, seconds: margins shrinking over the last step are
-        extrapolated this far (0: the current margins only).
+        `ProximityFadeGate` look-ahead, seconds.
+    shield : float or None
+        `ClearanceShieldGate` horizon, seconds, around the monitor (None: no shield).
+    ramp : float
+        `ClearanceShieldGate` ramp, metres.
+    projection : Projection or None
+        The loop's state projection, for the shield's prediction.
     """
     inner: Gate = base if proximity is None else ProximityFadeGate(base, proximity, lookahead)
     if fade is not None:
         inner = GoalFadeGate(inner, fade)
-    return ProgressMonitorGate(inner, window, min_progress, settle)
+    monitor = ProgressMonitorGate(inner, window, min_progress, settle, rearm=rearm)
+    return monitor if shield is None else ClearanceShieldGate(monitor, shield, ramp, projection=projection)
