@@ -90,11 +90,15 @@ class PipelineSpec:
         return asdict(self)
 
 
-def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection: Projection | None = None) -> Gate:
+def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection: Projection | None = None,
+              filtered: bool = False) -> Gate:
     """The gate named ``name`` (one of `GATE_MODES`), over the min rule with ``scale`` (m) and ``lambda_min``.
 
     ``projection`` is the loop's state projection, which the ``no-regret`` gate's clearance
-    shield runs in its prediction (None: robots are predicted on their own).
+    shield runs in its prediction (None: robots are predicted on their own). With ``filtered``
+    (a safety filter follows the gate) ``no-regret`` has no shield: the filter keeps the
+    clearance itself, and a shield that predicts without it cuts residuals that the filter
+    would make safe (docs/rl.md).
     """
     from formctl.safety.gate import ConstantGate, ResidualGate
     from formctl.safety.safeguard import GoalFadeGate, ProximityFadeGate, no_regret_gate
@@ -107,7 +111,7 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
     if name == "fade":
         return ProximityFadeGate(base, 1.0)
     if name == "no-regret":
-        return no_regret_gate(base, projection=projection)
+        return no_regret_gate(base, projection=projection, shield=None if filtered else 1.0)
     if name != "min-rule":
         raise ConfigError(f"--gate: unknown gate {name!r}; choose from {', '.join(GATE_MODES)}")
     return base
@@ -139,7 +143,7 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
     elif spec.projection == "control":
         terms = (resolve("projection", "control", alpha=spec.alpha),)
     if corrector is not None:
-        gate = make_gate(spec.gate, spec.gate_scale, spec.lambda_min, projection)
+        gate = make_gate(spec.gate, spec.gate_scale, spec.lambda_min, projection, filtered=safety_filter is not None)
     plant = UnicyclePlant(GaussianDisturbance() if spec.noise else None)
     return Pipeline(
         guidance=guidance,

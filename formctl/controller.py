@@ -59,7 +59,8 @@ class Controller:
         the `formctl.pipeline.Corrector` protocol. ``None``: guidance only.
     gate : str or Gate
         ``min-rule`` (the paper's adaptive gate, Eq. 9), ``none`` (lambda = 1), the no-regret
-        safeguards ``goal-fade``, ``fade`` and ``no-regret`` (`formctl.safety.safeguard`), or a `Gate`;
+        safeguards ``goal-fade``, ``fade`` and ``no-regret`` (`formctl.safety.safeguard`), or a `Gate`
+        (an `formctl.pipeline.ActionGate` also sees the guidance controls and the residual);
         used only with a corrector.
     filter : str or SafetyFilter, optional
         ``central``, ``decentral``, ``none``/``None``, or an object with the `SafetyFilter`
@@ -125,13 +126,15 @@ class Controller:
                 raise ConfigError("corrector: needs a residual(poses, world, u_guide) method (the Corrector protocol)")
             pipe = replace(pipe, corrector=corrector)
             if isinstance(gate, str):
-                pipe = replace(pipe, gate=make_gate(gate))
+                pipe = replace(pipe, gate=make_gate(gate, filtered=pipe.safety_filter is not None))
         if not isinstance(gate, str):
             pipe = replace(pipe, gate=gate)
         if filter is not None and filter_name is None:
             if not callable(getattr(filter, "filter", None)):
                 raise ConfigError("filter: needs a filter(poses, controls, world) method (the SafetyFilter protocol)")
             pipe = replace(pipe, safety_filter=filter)
+            if isinstance(gate, str) and pipe.corrector is not None:
+                pipe = replace(pipe, gate=make_gate(gate, filtered=True))
         self.pipeline: Pipeline = replace(pipe, projection=None)
         self.world = world
         self.last: StageRecord | None = None

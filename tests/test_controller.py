@@ -112,6 +112,26 @@ def test_custom_stage_objects(world):
     np.testing.assert_allclose(u, np.clip(0.5 * ctl.last.u_guide[0], -world.bounds, world.bounds))
 
 
+def test_no_regret_controller_shields_only_without_a_filter(world):
+    from formctl.safety.safeguard import ClearanceShieldGate, ProgressMonitorGate
+
+    class Half:
+        name = "half"
+
+        def residual(self, poses, world, u_guide):
+            return -0.5 * u_guide
+
+    bare = formctl.Controller(world, corrector=Half(), gate="no-regret")
+    assert isinstance(bare.pipeline.gate, ClearanceShieldGate) and bare.pipeline.gate.projection is None
+    named = formctl.Controller(world, corrector="random", gate="no-regret", filter="central")
+    own = formctl.Controller(world, corrector=Half(), gate="no-regret", filter=named.pipeline.safety_filter)
+    for ctl in (named, own):
+        assert isinstance(ctl.pipeline.gate, ProgressMonitorGate)
+    bare.reset(world.start[0])
+    bare(world.start[0])
+    np.testing.assert_allclose(bare.last.u_proposed, bare.last.u_guide + bare.last.lam[..., None] * bare.last.u_res)
+
+
 @pytest.mark.parametrize(
     "kwargs,field",
     [

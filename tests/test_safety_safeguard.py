@@ -130,6 +130,10 @@ def test_named_gates_and_the_monitor_reset_between_runs():
     assert isinstance(faded.base, GoalFadeGate) and isinstance(faded.base.base, ProximityFadeGate)
     # the pipeline's shield predicts with the pipeline's own state projection
     assert pipe.gate.projection is pipe.projection and pipe.projection is not None
+    # a safety filter after the gate keeps the clearance itself: no shield before it
+    filtered = build_pipeline(PipelineSpec(controller="random", gate="no-regret", filter="central"))
+    assert isinstance(filtered.gate, ProgressMonitorGate) and filtered.gate.rearm
+    assert isinstance(make_gate("no-regret", filtered=True), ProgressMonitorGate)
 
 
 def test_paper_preset_keeps_the_paper_gate():

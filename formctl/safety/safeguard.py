@@ -2,25 +2,27 @@
 
 formctl's extension to the paper (off in the paper preset). A residual trained on one
 distribution of layouts can, on another, keep a formation orbiting its goal or pushing against
-a blockage that the guidance alone would clear. Three composable gates bound that regret:
+a blockage that the guidance alone would clear, or bring it into contacts the guidance alone
+would not make. Four composable gates bound that regret:
 
 * `GoalFadeGate` multiplies a base gate by a ramp that reaches 0 inside the goal region, so the
-  last metres are the guidance law's (a converging law then settles instead of orbiting; the
-  ``goal-fade`` gate, not part of ``no-regret``);
-* `ProximityFadeGate` (the ``fade`` gate without look-ahead, part of ``no-regret`` with it)
-  multiplies a base gate by a ramp that reaches 0 as a robot comes within ``d_safe`` of an
-  obstacle's edge or ``d_min`` of a robot of another formation, so contacts
-  are approached under the guidance law's own repulsion, not the residual's; with a look-ahead
-  it also extrapolates the margins shrinking over the last step, so that a pair closing fast is
-  handed over early;
+  last metres are the guidance law's (the ``goal-fade`` gate, not part of ``no-regret``);
+* `ProximityFadeGate` (the ``fade`` gate; not part of ``no-regret`` any more) multiplies a base
+  gate by a ramp that reaches 0 as a robot comes within ``d_safe`` of an obstacle's edge or
+  ``d_min`` of a robot of another formation, optionally extrapolating shrinking margins;
 * `ProgressMonitorGate` watches every formation's distance to its goal and switches the residual
-  off for a formation (for the rest of the episode) when, over a window, it stops making the
-  progress the guidance law is designed to make (which also ends an orbit around the goal).
+  off for a formation when, over a window, it stops making progress (which also ends an orbit
+  around the goal); re-armed (as in ``no-regret``), it switches the residual back on when the
+  formation stalls under the guidance law as well, so a deadlock of the guidance is not made
+  permanent;
+* `ClearanceShieldGate` (an `formctl.pipeline.ActionGate`: it sees the controls) predicts one
+  second ahead under the guidance alone and under the gated residual, and zeroes a formation's
+  residual when it would bring the formation closer to a contact than the guidance would.
 
-All are `formctl.pipeline.Gate` stages (``gate(poses, world) -> lambda (B, N)``); the monitor
-and the look-ahead keep a little state per environment (the monitor's goal distances, the last
-margins), cleared by ``reset()`` (which `formctl.pipeline.Pipeline.reset` calls at the start of
-every run). They expect one call per control step; the training environments, whose
+``no-regret`` (`no_regret_gate`) is the shield over the re-arming monitor over the paper's min
+rule. The monitor and the look-ahead keep a little state per environment (goal distances, the
+last margins), cleared by ``reset()`` (which `formctl.pipeline.Pipeline.reset` calls at the
+start of every run). They expect one call per control step; the training environments, whose
 environments restart one by one, refuse ``no-regret``.
 """
 
@@ -155,8 +157,9 @@ class ProgressMonitorGate:
     Every call records each formation's goal distance. When, over the last ``window`` calls, a
     formation has come closer by less than ``min_progress`` metres while it is still outside
     ``goal_radius + settle`` of the goal, its robots get ``lambda = 0`` from then on (until
-    `reset`). The guidance law alone then finishes the episode: the closed loop is never left
-    in a regime the guidance would not have entered by itself for longer than the window.
+    `reset`, or, with ``rearm``, until it stalls again under the guidance). The closed loop is
+    never left in a regime the guidance would not have entered by itself for longer than the
+    window.
 
     Parameters
     ----------
@@ -170,6 +173,11 @@ class ProgressMonitorGate:
         Within ``goal_radius + settle`` of the goal the monitor always hands over (metres; 0: only
         at the goal). A settle region makes the last metres the guidance's, which costs success
         where the guidance cannot settle by itself (goals near walls and obstacles).
+    rearm : bool
+        Give a handed-back formation its residual again when it then stalls for a whole window
+        under the guidance law too (and take it back after the next stalled window, and so on):
+        a formation is switched at most once per ``window`` steps. Without it the hand-over is
+        final. A formation that reached the goal region stays with the guidance either way.
     """
 
     base: Gate
