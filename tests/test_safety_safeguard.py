@@ -86,6 +86,7 @@ def test_rearmed_monitor_hands_a_formation_back_and_forth_one_window_at_a_time()
     # formation 2 made progress under the guidance after its hand-over: it stays off
     assert np.all(lam[0, group == 2] == 0.0)
     np.testing.assert_array_equal(rearmed.switched_off, [[False, False, True]])  # 0 was just handed back
+    np.testing.assert_array_equal(rearmed.rearmed, [[True, False, False]])
 
 
 def test_rearmed_monitor_keeps_a_formation_that_reached_its_goal_off():
@@ -363,7 +364,28 @@ def test_pipeline_hands_the_shield_the_controls():
 
 @pytest.mark.parametrize("kwargs,field", [(dict(horizon=0.0), "horizon"), (dict(horizon=np.inf), "horizon"),
                                           (dict(ramp=-1.0), "ramp"), (dict(ramp=np.nan), "ramp"),
-                                          (dict(substeps=0), "substeps"), (dict(substeps=2.0), "substeps")])
+                                          (dict(substeps=0), "substeps"), (dict(substeps=2.0), "substeps"),
+                                          (dict(floor=np.nan), "floor")])
 def test_bad_shield_parameters_are_refused(kwargs, field):
     with pytest.raises(ConfigError, match=f"gate.{field}"):
         ClearanceShieldGate(ConstantGate(1.0), **kwargs)
+
+
+def test_shield_lets_a_rearmed_formation_close_in_down_to_the_floor():
+    # The guidance stands still; the residual drives robot 0 from 0.3 m of margin to 0.1 m in
+    # 1 s: cut, unless the monitor reports the formation re-armed (the guidance stalled too).
+    world, poses = _lone_robot_at_obstacle(0.3)
+    group = world.formations.group
+    u_g, toward = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
+    toward[0, 0, 0] = 0.2
+
+    class Rearmed:
+        rearmed = np.array([[True] + [False] * (world.formations.n_formations - 1)])
+
+        def gate(self, poses, world):
+            return np.ones(poses.shape[:2])
+
+    assert np.all(ClearanceShieldGate(ConstantGate(1.0)).gate_actions(poses, world, u_g, toward)[0, group == 0] == 0)
+    assert np.all(ClearanceShieldGate(Rearmed()).gate_actions(poses, world, u_g, toward) == 1.0)
+    assert np.all(ClearanceShieldGate(Rearmed(), floor=None).gate_actions(poses, world, u_g, toward)[0, group == 0] == 0)
+    assert np.all(ClearanceShieldGate(Rearmed(), floor=0.15).gate_actions(poses, world, u_g, toward)[0, group == 0] == 0)

@@ -190,6 +190,7 @@ class ProgressMonitorGate:
     _off: np.ndarray | None = field(default=None, init=False, repr=False)
     _since: np.ndarray | None = field(default=None, init=False, repr=False)
     _home: np.ndarray | None = field(default=None, init=False, repr=False)
+    _rearmed: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
@@ -205,9 +206,15 @@ class ProgressMonitorGate:
         self._off = None
         self._since = None
         self._home = None
+        self._rearmed = None
         reset = getattr(self.base, "reset", None)
         if reset is not None:
             reset()
+
+    @property
+    def rearmed(self) -> np.ndarray | None:
+        """Formations given their residual back after stalling under the guidance too, ``(B, M)`` bool."""
+        return self._rearmed
 
     @property
     def switched_off(self) -> np.ndarray | None:
@@ -223,6 +230,7 @@ class ProgressMonitorGate:
         if self._since is None or self._since.shape != dist.shape:
             self._since = np.zeros(dist.shape, dtype=np.int64)
             self._home = np.zeros(dist.shape, dtype=bool)
+            self._rearmed = np.zeros(dist.shape, dtype=bool)
         self._since += 1
         if len(self._history) > self.window:
             old = self._history.pop(0)
@@ -230,6 +238,7 @@ class ProgressMonitorGate:
                 & (self._since > self.window) & ~self._home
             if not self.rearm:
                 stalled &= ~self._off
+            self._rearmed = (self._rearmed & ~stalled) | (stalled & self._off)
             self._off ^= stalled
             self._since[stalled] = 0
         home = dist <= world.goal_radius + self.settle
@@ -249,7 +258,8 @@ class ClearanceShieldGate:
     any of its robots meets on it: ``||p - o_l|| - r_l - d_safe`` to an obstacle, ``||p - p_j|| -
     d_min`` to a robot of another formation (`ProximityFadeGate.margins`), metres. A formation
     keeps ``lambda`` where its clearance under the proposal is at least ``min(clearance under the
-    guidance, ramp)``; otherwise its robots get ``lambda = 0`` for that step.
+    guidance, ramp)`` (or, once the guidance alone has stalled too, at least ``floor``);
+    otherwise its robots get ``lambda = 0`` for that step.
 
     The decision is per formation, not per robot, and the prediction runs the loop's state
     projection, because the projection moves a formation rigidly: a robot whose own residual is
@@ -272,6 +282,11 @@ class ClearanceShieldGate:
     projection : Projection or None
         The state projection the loop applies after the plant (`formctl.builder.build_pipeline`
         passes its own); ``None`` predicts each robot on its own.
+    floor : float or None
+        For a formation that ``base`` reports as ``rearmed`` (`ProgressMonitorGate.rearmed`: it
+        stalled under the guidance law alone, so the guidance's clearance is the clearance of a
+        deadlock), the residual is also kept while the predicted clearance stays at least
+        ``floor`` metres (None: never).
     """
 
     base: Gate
@@ -279,6 +294,7 @@ class ClearanceShieldGate:
     ramp: float = 1.0
     substeps: int = 5
     projection: Projection | None = None
+    floor: float | None = 0.0
     name: str = "clearance-shield"
 
     def __post_init__(self) -> None:
@@ -286,6 +302,8 @@ class ClearanceShieldGate:
             value = getattr(self, key)
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"gate.{key}: must be a finite {unit}, got {value}")
+        if self.floor is not None and not np.isfinite(self.floor):
+            raise ConfigError(f"gate.floor: must be a finite distance (m) or None, got {self.floor}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
             raise ConfigError(f"gate.substeps: must be a positive number of steps, got {self.substeps!r}")
 
@@ -342,6 +360,9 @@ class ClearanceShieldGate:
         np.minimum.at(corrected, (slice(None), group),
                       self.predicted_clearance(poses, u_guide + lam[..., None] * u_res, world))
         keep = corrected >= np.minimum(alone, self.ramp)
+        rearmed = getattr(self.base, "rearmed", None)
+        if self.floor is not None and rearmed is not None and rearmed.shape == keep.shape:
+            keep |= rearmed & (corrected >= self.floor)
         return np.where(keep[:, group], lam, 0.0)
 
 
