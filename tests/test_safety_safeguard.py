@@ -372,12 +372,17 @@ def test_bad_shield_parameters_are_refused(kwargs, field):
 
 
 def test_shield_lets_a_rearmed_formation_close_in_down_to_the_floor():
-    # The guidance stands still; the residual drives robot 0 from 0.3 m of margin to 0.1 m in
-    # 1 s: cut, unless the monitor reports the formation re-armed (the guidance stalled too).
+    # The guidance stands still; the residual drives robot 0 from 0.3 m of margin to 0.3 - v m
+    # in 1 s: cut, unless the monitor reports the formation re-armed (the guidance stalled too)
+    # and 0.3 - v stays above the floor.
     world, poses = _lone_robot_at_obstacle(0.3)
     group = world.formations.group
-    u_g, toward = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
-    toward[0, 0, 0] = 0.2
+    u_g = np.zeros((1, world.n_robots, 2))
+
+    def toward(v):
+        out = np.zeros_like(u_g)
+        out[0, 0, 0] = v
+        return out
 
     class Rearmed:
         rearmed = np.array([[True] + [False] * (world.formations.n_formations - 1)])
@@ -385,7 +390,12 @@ def test_shield_lets_a_rearmed_formation_close_in_down_to_the_floor():
         def gate(self, poses, world):
             return np.ones(poses.shape[:2])
 
-    assert np.all(ClearanceShieldGate(ConstantGate(1.0)).gate_actions(poses, world, u_g, toward)[0, group == 0] == 0)
-    assert np.all(ClearanceShieldGate(Rearmed()).gate_actions(poses, world, u_g, toward) == 1.0)
-    assert np.all(ClearanceShieldGate(Rearmed(), floor=None).gate_actions(poses, world, u_g, toward)[0, group == 0] == 0)
-    assert np.all(ClearanceShieldGate(Rearmed(), floor=0.15).gate_actions(poses, world, u_g, toward)[0, group == 0] == 0)
+    def kept(shield, v):
+        return bool(np.all(shield.gate_actions(poses, world, u_g, toward(v))[0, group == 0] == 1.0))
+
+    assert ClearanceShieldGate(Rearmed()).floor == 0.25
+    assert not kept(ClearanceShieldGate(ConstantGate(1.0)), 0.04)  # not re-armed: no closing in
+    assert kept(ClearanceShieldGate(Rearmed()), 0.04)  # 0.26 m >= 0.25 m
+    assert not kept(ClearanceShieldGate(Rearmed()), 0.2)  # 0.10 m < 0.25 m
+    assert kept(ClearanceShieldGate(Rearmed(), floor=0.05), 0.2)
+    assert not kept(ClearanceShieldGate(Rearmed(), floor=None), 0.04)

@@ -294,7 +294,7 @@ class ClearanceShieldGate:
     ramp: float = 1.0
     substeps: int = 5
     projection: Projection | None = None
-    floor: float | None = 0.0
+    floor: float | None = 0.25
     name: str = "clearance-shield"
 
     def __post_init__(self) -> None:
@@ -368,7 +368,8 @@ class ClearanceShieldGate:
 
 def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, min_progress: float = 0.25,
                    settle: float = 0.0, rearm: bool = True, proximity: float | None = None, lookahead: float = 1.0,
-                   shield: float | None = 1.0, ramp: float = 1.0, projection: Projection | None = None) -> Gate:
+                   shield: float | None = 1.0, ramp: float = 1.0, floor: float | None = 0.25,
+                   projection: Projection | None = None) -> Gate:
     """The safeguard of ``--gate no-regret``: the clearance shield over the re-arming progress monitor over ``base``.
 
     The defaults leave the last metres to the residual: handing them to the guidance law (a goal
@@ -395,8 +396,8 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
         `ProximityFadeGate` look-ahead, seconds.
     shield : float or None
         `ClearanceShieldGate` horizon, seconds, around the monitor (None: no shield).
-    ramp : float
-        `ClearanceShieldGate` ramp, metres.
+    ramp, floor : float
+        `ClearanceShieldGate` ramp and floor, metres.
     projection : Projection or None
         The loop's state projection, for the shield's prediction.
     """
@@ -404,4 +405,4 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
     if fade is not None:
         inner = GoalFadeGate(inner, fade)
     monitor = ProgressMonitorGate(inner, window, min_progress, settle, rearm=rearm)
-    return monitor if shield is None else ClearanceShieldGate(monitor, shield, ramp, projection=projection)
+    return monitor if shield is None else ClearanceShieldGate(monitor, shield, ramp, projection=projection, floor=floor)
