@@ -353,12 +353,14 @@ class ClearanceShieldGate:
         """
         lam = self.base.gate(poses, world)
         group = world.formations.group
-        shape = (poses.shape[0], world.formations.n_formations)
-        alone = np.full(shape, np.inf)
-        np.minimum.at(alone, (slice(None), group), self.predicted_clearance(poses, u_guide, world))
-        corrected = np.full(shape, np.inf)
-        np.minimum.at(corrected, (slice(None), group),
-                      self.predicted_clearance(poses, u_guide + lam[..., None] * u_res, world))
+        b = poses.shape[0]
+        # both predictions in one batch of 2B environments: half the per-call overhead
+        twice = world.take(np.concatenate([np.arange(b), np.arange(b)]))
+        clearance = self.predicted_clearance(np.concatenate([poses, poses]),
+                                             np.concatenate([u_guide, u_guide + lam[..., None] * u_res]), twice)
+        per_formation = np.full((2 * b, world.formations.n_formations), np.inf)
+        np.minimum.at(per_formation, (slice(None), group), clearance)
+        alone, corrected = per_formation[:b], per_formation[b:]
         keep = corrected >= np.minimum(alone, self.ramp)
         rearmed = getattr(self.base, "rearmed", None)
         if self.floor is not None and rearmed is not None and rearmed.shape == keep.shape:
