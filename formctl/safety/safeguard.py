@@ -330,15 +330,24 @@ class ClearanceShieldGate:
         """
         u = clip_controls(controls, world.v_max, world.omega_max)
         h = self.horizon / self.substeps
+        group = world.formations.group
+        same = np.where(group[:, None] == group[None, :], np.inf, 0.0)  # own formation: not counted
+        counted = bool(np.isfinite(same).any())
+        obs = world.obstacles
         p = poses
         worst = np.full(poses.shape[:2], np.inf)
         for _ in range(self.substeps):
             p = unicycle_step(p, u, h)
             if self.projection is not None:
                 p = self.projection.project(p, world)
-            for m in ProximityFadeGate.margins(p, world):
-                if m.shape[-1]:
-                    worst = np.minimum(worst, m.min(-1))
+            x, y = p[..., 0], p[..., 1]
+            if counted:  # the smallest squared distance first: one square root per robot, not per pair
+                d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2 + same
+                worst = np.minimum(worst, np.sqrt(d2.min(-1)) - world.d_min)
+            if obs.shape[1]:
+                edge = np.sqrt((x[:, :, None] - obs[:, None, :, 0]) ** 2 + (y[:, :, None] - obs[:, None, :, 1]) ** 2) \
+                    - obs[:, None, :, 2] - world.d_safe
+                worst = np.minimum(worst, edge.min(-1))
         return worst
 
     def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
