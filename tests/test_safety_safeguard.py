@@ -105,7 +105,8 @@ def test_progress_monitor_hands_over_inside_the_settle_region():
 
 
 @pytest.mark.parametrize("kwargs,field", [(dict(window=0), "window"), (dict(window=2.5), "window"),
-                                          (dict(min_progress=-1.0), "min_progress"), (dict(settle=np.nan), "settle")])
+                                          (dict(min_progress=-1.0), "min_progress"), (dict(settle=np.nan), "settle"),
+                                          (dict(rearm="yes"), "rearm")])
 def test_bad_monitor_parameters_are_refused(kwargs, field):
     with pytest.raises(ConfigError, match=field):
         ProgressMonitorGate(ConstantGate(1.0), **kwargs)

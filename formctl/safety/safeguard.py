@@ -184,9 +184,9 @@ class ProgressMonitorGate:
     window: int = 50
     min_progress: float = 0.25
     settle: float = 0.0
+    rearm: bool = False
     name: str = "progress-monitor"
     _history: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
-    rearm: bool = False
     _off: np.ndarray | None = field(default=None, init=False, repr=False)
     _since: np.ndarray | None = field(default=None, init=False, repr=False)
     _home: np.ndarray | None = field(default=None, init=False, repr=False)
@@ -199,6 +199,8 @@ class ProgressMonitorGate:
             value = getattr(self, key)
             if not (np.isfinite(value) and value >= 0):
                 raise ConfigError(f"gate.{key}: must be a finite distance >= 0 (m), got {value}")
+        if not isinstance(self.rearm, (bool, np.bool_)):
+            raise ConfigError(f"gate.rearm: must be true or false, got {self.rearm!r}")
 
     def reset(self) -> None:
         """Forget the history: a new run starts with the residual on everywhere."""
@@ -246,6 +248,7 @@ class ProgressMonitorGate:
         self._off |= home
         lam = self.base.gate(poses, world)
         return np.where(self._off[:, world.formations.group], 0.0, lam)
+
 
 @dataclass
 class ClearanceShieldGate:
