@@ -125,16 +125,14 @@ class Controller:
             if not callable(getattr(corrector, "residual", None)):
                 raise ConfigError("corrector: needs a residual(poses, world, u_guide) method (the Corrector protocol)")
             pipe = replace(pipe, corrector=corrector)
-            if isinstance(gate, str):
-                pipe = replace(pipe, gate=make_gate(gate, filtered=pipe.safety_filter is not None))
-        if not isinstance(gate, str):
-            pipe = replace(pipe, gate=gate)
         if filter is not None and filter_name is None:
             if not callable(getattr(filter, "filter", None)):
                 raise ConfigError("filter: needs a filter(poses, controls, world) method (the SafetyFilter protocol)")
             pipe = replace(pipe, safety_filter=filter)
-            if isinstance(gate, str) and pipe.corrector is not None:
-                pipe = replace(pipe, gate=make_gate(gate, filtered=True))
+        if not isinstance(gate, str):
+            pipe = replace(pipe, gate=gate)
+        elif pipe.corrector is not None:  # named: for the stages now in place (a filter drops the shield)
+            pipe = replace(pipe, gate=make_gate(gate, filtered=pipe.safety_filter is not None))
         self.pipeline: Pipeline = replace(pipe, projection=None)
         self.world = world
         self.last: StageRecord | None = None

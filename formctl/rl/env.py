@@ -96,7 +96,7 @@ class EnvConfig:
         Mismatch(**self.mismatch)  # validates the keys and values
         if self.gate == "no-regret":  # its monitor keeps per-episode state, which individual env resets would mix
             raise ConfigError("env.gate: 'no-regret' keeps per-episode state; train with min-rule, goal-fade or fade and "
-                              "add the progress monitor at evaluation")
+                              "add no-regret at evaluation")
 
     def spec(self) -> PipelineSpec:
         """The guidance/filter/projection part as a `PipelineSpec` (no corrector)."""

@@ -46,6 +46,25 @@ def _goal_distance(poses: np.ndarray, world: World) -> np.ndarray:
     return np.linalg.norm(centroids(poses, world.formations) - world.goals, axis=-1)
 
 
+def _smallest_margin(poses: np.ndarray, world: World, same: np.ndarray) -> np.ndarray:
+    """Every robot's smallest margin, ``(B, N)`` metres: the row minima of `ProximityFadeGate.margins`.
+
+    ``same`` is ``(N, N)``: ``inf`` for pairs of one formation (not counted), 0 otherwise. The
+    smallest squared distance is taken first, so there is one square root per robot, not per pair.
+    """
+    x, y = poses[..., 0], poses[..., 1]
+    out = np.full(x.shape, np.inf)
+    if np.isfinite(same).any():
+        d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2 + same
+        out = np.sqrt(d2.min(-1)) - world.d_min
+    obs = world.obstacles
+    if obs.shape[1]:
+        edge = np.sqrt((x[:, :, None] - obs[:, None, :, 0]) ** 2 + (y[:, :, None] - obs[:, None, :, 1]) ** 2) \
+            - obs[:, None, :, 2] - world.d_safe
+        out = np.minimum(out, edge.min(-1))
+    return out
+
+
 @dataclass(frozen=True)
 class GoalFadeGate:
     """``lambda = base * clip((d_goal - goal_radius) / fade, 0, 1)`` per robot.
@@ -226,13 +245,11 @@ class ProgressMonitorGate:
     def gate(self, poses: np.ndarray, world: World) -> np.ndarray:
         """``lambda`` per robot, ``(B, N)``: the base gate's, 0 for handed-back formations."""
         dist = _goal_distance(poses, world)
-        if self._off is None or self._off.shape != dist.shape:
-            self._history, self._off, self._since = [], np.zeros(dist.shape, dtype=bool), None
-        self._history.append(dist)
-        if self._since is None or self._since.shape != dist.shape:
+        if self._off is None or self._off.shape != dist.shape:  # a new run or another batch: start afresh
+            self._history = []
+            self._off, self._home, self._rearmed = (np.zeros(dist.shape, dtype=bool) for _ in range(3))
             self._since = np.zeros(dist.shape, dtype=np.int64)
-            self._home = np.zeros(dist.shape, dtype=bool)
-            self._rearmed = np.zeros(dist.shape, dtype=bool)
+        self._history.append(dist)
         self._since += 1
         if len(self._history) > self.window:
             old = self._history.pop(0)
@@ -335,22 +352,13 @@ class ClearanceShieldGate:
         h = self.horizon / self.substeps
         group = world.formations.group
         same = np.where(group[:, None] == group[None, :], np.inf, 0.0)  # own formation: not counted
-        counted = bool(np.isfinite(same).any())
-        obs = world.obstacles
         p = poses
         worst = np.full(poses.shape[:2], np.inf)
         for _ in range(self.substeps):
             p = unicycle_step(p, u, h)
             if self.projection is not None:
                 p = self.projection.project(p, world)
-            x, y = p[..., 0], p[..., 1]
-            if counted:  # the smallest squared distance first: one square root per robot, not per pair
-                d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2 + same
-                worst = np.minimum(worst, np.sqrt(d2.min(-1)) - world.d_min)
-            if obs.shape[1]:
-                edge = np.sqrt((x[:, :, None] - obs[:, None, :, 0]) ** 2 + (y[:, :, None] - obs[:, None, :, 1]) ** 2) \
-                    - obs[:, None, :, 2] - world.d_safe
-                worst = np.minimum(worst, edge.min(-1))
+            worst = np.minimum(worst, _smallest_margin(p, world, same))
         return worst
 
     def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
