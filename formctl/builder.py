@@ -18,7 +18,7 @@ from formctl.registry import CHECKPOINT_LOADER, CONTROLLERS, FILTERS, GUIDANCE, 
 __all__ = ["PipelineSpec", "build_pipeline", "make_gate", "PROJECTION_MODES", "FILTER_MODES", "GATE_MODES"]
 
 PROJECTION_MODES = ("state", "safe-state", "control", "off")
-GATE_MODES = ("min-rule", "none", "goal-fade", "fade", "no-regret")
+GATE_MODES = ("min-rule", "none", "goal-fade", "fade", "shield", "no-regret")
 FILTER_MODES = ("none", "central", "decentral")
 
 
@@ -98,10 +98,11 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
     shield runs in its prediction (None: robots are predicted on their own). With ``filtered``
     (a safety filter follows the gate) ``no-regret`` has no shield: the filter keeps the
     clearance itself, and a shield that predicts without it cuts residuals that the filter
-    would make safe (docs/rl.md).
+    would make safe (docs/rl.md); ``shield`` (the clearance shield over the min rule alone, which
+    keeps no state and so can be trained under) is then the min rule.
     """
     from formctl.safety.gate import ConstantGate, ResidualGate
-    from formctl.safety.safeguard import GoalFadeGate, ProximityFadeGate, no_regret_gate
+    from formctl.safety.safeguard import ClearanceShieldGate, GoalFadeGate, ProximityFadeGate, no_regret_gate
 
     if name == "none":
         return ConstantGate(1.0)
@@ -110,6 +111,8 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
         return GoalFadeGate(base)
     if name == "fade":
         return ProximityFadeGate(base, 1.0)
+    if name == "shield":  # stateless, so training environments take it (no-regret's monitor is not)
+        return base if filtered else ClearanceShieldGate(base, projection=projection)
     if name == "no-regret":
         return no_regret_gate(base, projection=projection, shield=None if filtered else 1.0)
     if name != "min-rule":

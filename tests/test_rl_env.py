@@ -152,3 +152,38 @@ def test_stateful_guidance_is_reset_per_environment_and_saved():
     np.testing.assert_array_equal(other.gstate.progress, env.gstate.progress)
     act = np.zeros((2, 12, 2))
     np.testing.assert_array_equal(env.step(act).obs, other.step(act).obs)
+
+
+def test_training_under_the_shield_cuts_whole_formations_to_the_guidance():
+    """gate='shield' trains under the stateless clearance shield: each formation moves either as
+    under the min rule (residual kept) or as under a zero action (residual cut), never a mix."""
+    from formctl.safety.safeguard import ClearanceShieldGate
+
+    cfgs, seeds = [random_scenario(s) for s in (21, 22, 23, 24)], [21, 22, 23, 24]
+    envs = {g: FormationVecEnv(EnvConfig(gate=g), cfgs, seeds) for g in ("shield", "min-rule")}
+    still = FormationVecEnv(EnvConfig(), cfgs, seeds)
+    shield = envs["shield"].pipeline.gate
+    assert isinstance(shield, ClearanceShieldGate) and shield.projection is envs["shield"].pipeline.projection
+    rng = np.random.default_rng(0)
+    group = envs["shield"].world.formations.group
+    cut_seen = kept_seen = 0
+    for _ in range(30):
+        act = rng.uniform(-1, 1, (4, 12, 2))
+        world, poses = envs["shield"].world, envs["shield"].poses.copy()
+        u_g, _ = envs["shield"].pipeline.guidance.command(poses, world, envs["shield"].gstate)
+        u_res = scale_action(act, world)
+        lam = shield.gate_actions(poses, world, u_g, u_res)
+        base = shield.base.gate(poses, world)
+        after = {g: e.step(act).obs for g, e in envs.items()} | {"zero": still.step(np.zeros_like(act)).obs}
+        for b in range(4):
+            for m in range(group.max() + 1):
+                rows = group == m
+                if np.all(lam[b, rows] == 0) and np.any(base[b, rows] > 0):
+                    cut_seen += 1
+                    np.testing.assert_allclose(after["shield"][b, rows, :3], after["zero"][b, rows, :3], atol=1e-12)
+                else:
+                    kept_seen += 1
+                    np.testing.assert_allclose(after["shield"][b, rows, :3], after["min-rule"][b, rows, :3], atol=1e-12)
+        for e in (*envs.values(), still):  # the three must keep seeing the same state
+            e.set_state(envs["shield"].get_state())
+    assert cut_seen and kept_seen

@@ -136,6 +136,10 @@ def test_named_gates_and_the_monitor_reset_between_runs():
     filtered = build_pipeline(PipelineSpec(controller="random", gate="no-regret", filter="central"))
     assert isinstance(filtered.gate, ProgressMonitorGate) and filtered.gate.rearm
     assert isinstance(make_gate("no-regret", filtered=True), ProgressMonitorGate)
+    # the stateless shield (trainable): over the min rule, dropped in front of a filter
+    shield = make_gate("shield", 3.0, 0.1, pipe.projection)
+    assert isinstance(shield, ClearanceShieldGate) and shield.projection is pipe.projection
+    assert shield.base == ResidualGate(3.0, 0.1) and make_gate("shield", filtered=True) == ResidualGate()
 
 
 def test_paper_preset_keeps_the_paper_gate():
@@ -261,7 +265,7 @@ def test_training_environments_take_fade_and_refuse_no_regret():
     env.observe()
     res = env.step(np.zeros((1, env.n_robots, 2), dtype=np.float32))
     assert np.all(np.isfinite(res.reward))
-    with pytest.raises(ConfigError, match="goal-fade or fade"):
+    with pytest.raises(ConfigError, match="goal-fade, fade or shield"):
         EnvConfig(gate="no-regret")
 
 

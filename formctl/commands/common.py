@@ -121,7 +121,7 @@ def add_pipeline_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--projection", default="state", choices=PROJECTION_MODES, help="Kabsch projection mode")
     p.add_argument("--alpha", type=float, default=0.8, help="projection fraction in [0, 1]")
     p.add_argument("--gate", default="min-rule", choices=GATE_MODES,
-                   help="residual gate (none: lambda = 1; goal-fade, fade, no-regret: formctl's safeguards)")
+                   help="residual gate (none: lambda = 1; goal-fade, fade, shield, no-regret: formctl's safeguards)")
     p.add_argument("--noise", action="store_true", help="the paper's Gaussian disturbance")
 
 

@@ -95,8 +95,8 @@ class EnvConfig:
             raise ConfigError(f"env.reward: unknown weight(s) {', '.join(sorted(unknown))}")
         Mismatch(**self.mismatch)  # validates the keys and values
         if self.gate == "no-regret":  # its monitor keeps per-episode state, which individual env resets would mix
-            raise ConfigError("env.gate: 'no-regret' keeps per-episode state; train with min-rule, goal-fade or fade and "
-                              "add no-regret at evaluation")
+            raise ConfigError("env.gate: 'no-regret' keeps per-episode state; train with min-rule, goal-fade, fade or "
+                              "shield and add no-regret at evaluation")
 
     def spec(self) -> PipelineSpec:
         """The guidance/filter/projection part as a `PipelineSpec` (no corrector)."""
@@ -126,7 +126,8 @@ class EnvConfig:
 def make_pipeline(cfg: EnvConfig) -> Pipeline:
     """The pipeline of ``cfg`` with the gate set and the plant replaced when there is mismatch."""
     pipe = build_pipeline(cfg.spec())
-    pipe.gate = make_gate(cfg.gate, cfg.gate_scale, cfg.lambda_min)
+    pipe.gate = make_gate(cfg.gate, cfg.gate_scale, cfg.lambda_min, pipe.projection,
+                          filtered=pipe.safety_filter is not None)
     mm = Mismatch(**cfg.mismatch)
     if not mm.nominal:
         pipe.plant = MismatchPlant(mm, GaussianDisturbance() if cfg.noise else None)
