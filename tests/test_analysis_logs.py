@@ -1,6 +1,8 @@
 import gzip
 import json
 
+import pytest
+
 from formctl.analysis.plots import read_jsonl
 from formctl.analysis.report import find_training_logs
 
@@ -17,7 +19,14 @@ def test_compressed_logs_read_like_plain(tmp_path):
 
 
 def test_shipped_training_logs_are_found():
+    """The logs found are the shipped (v2) policies' runs, not the v1 ones kept beside them."""
+    torch = pytest.importorskip("torch")
+    from formctl.rl.residual import shipped_path
+
     logs = find_training_logs()
-    assert {"TD3", "DDPG"} <= set(logs)
-    rows = read_jsonl(logs["TD3"] / "log.jsonl")
-    assert rows[-1]["episode"] == 18000 and {"env_steps", "reward", "success", "goal_radius"} <= set(rows[0])
+    assert {"TD3", "DDPG", "TD3-virtual"} <= set(logs) and all("v1" not in p.parts for p in logs.values())
+    for name, algo in (("TD3", "td3"), ("DDPG", "ddpg"), ("TD3-virtual", "td3_virtual")):
+        rows = read_jsonl(logs[name] / "log.jsonl")
+        meta = torch.load(shipped_path(algo), weights_only=True)["meta"]
+        assert rows[-1]["episode"] == meta["run_episodes"] and meta["episode"] <= rows[-1]["episode"]
+        assert {"env_steps", "reward", "success", "goal_radius", "source"} <= set(rows[0])

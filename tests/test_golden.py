@@ -30,7 +30,8 @@ TORCH_STEPS = 1
 
 def _torch_case(name: str) -> bool:
     """The case's residual is a shipped torch policy (its spec names one)."""
-    return str(record.simulate_cases()[name][0].get("controller") or "").startswith("residual-")
+    controller = str(record.simulate_cases()[name][0].get("controller") or "")
+    return controller.startswith("residual-") or controller.endswith(".pt")
 
 
 def _compare(prefix: str, arrays: dict[str, np.ndarray], first_steps: int | None = None) -> None:

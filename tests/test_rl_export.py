@@ -29,6 +29,9 @@ from formctl.simulator import simulate
 from formctl.world import build_world
 
 TOL = 1e-5
+#: A closed loop amplifies float32 rounding: over 50 steps the v2 TD3 policy's poses drift apart by
+#: up to 1e-4 m (docs/rl.md); a wrong layer, scale or bound moves them by centimetres.
+LOOP_TOL = 1e-3
 SHIPPED = {"residual-td3": load_shipped_td3, "residual-ddpg": load_shipped_ddpg,
            "residual-td3-virtual": load_shipped_td3_virtual}
 #: Training-like, held-out and paper-sized scenarios; poses are the starts plus 1.5 m/rad noise.
@@ -157,7 +160,8 @@ def test_closed_loop_rollout_matches_the_pt_policy(exported, fmt):
     got = simulate(world, pipe, horizon=50)
     assert got.poses.shape == ref.poses.shape and got.poses.shape[1] == 51
     assert np.abs(ref.poses[:, -1] - ref.poses[:, 0]).max() > 1.0  # the robots moved
-    np.testing.assert_allclose(got.poses, ref.poses, rtol=0, atol=TOL)
+    np.testing.assert_allclose(got.poses[:, 1], ref.poses[:, 1], rtol=0, atol=TOL)  # one step: the call's error
+    np.testing.assert_allclose(got.poses, ref.poses, rtol=0, atol=LOOP_TOL)
 
 
 def test_checkpoint_loader_is_the_torch_free_dispatcher_and_still_reads_pt():

@@ -110,3 +110,17 @@ def test_shipped_policies_load_weights_only_and_are_small(loader, algo):
     world = build_world(random_scenario(10_000))
     r = pol.residual(world.start, world, np.zeros((1, 12, 2)))
     assert r.shape == (1, 12, 2) and np.isfinite(r).all()
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg", "td3_virtual"])
+def test_first_shipped_policies_still_load_by_file(algo):
+    """The v1 policies (random scenarios only) stay in the package, load by path, and are not today's."""
+    old, new = load_corrector(shipped_path(algo, "v1")), load_corrector(shipped_path(algo))
+    assert old.meta["algo"] == new.meta["algo"] == algo.split("_")[0]
+    world = build_world(random_scenario(10_001))
+    r_old = old.residual(world.start, world, np.zeros((1, 12, 2)))
+    r_new = new.residual(world.start, world, np.zeros((1, 12, 2)))
+    assert np.isfinite(r_old).all() and not np.allclose(r_old, r_new)
+    spec = PipelineSpec(controller=str(shipped_path(algo, "v1")))
+    assert build_pipeline(spec).corrector.meta == old.meta
+

@@ -106,12 +106,13 @@ def available(spec: PipelineSpec) -> str | None:
 def find_training_logs(roots: tuple[Path, ...] | None = None) -> dict[str, Path]:
     """Training-run folders (holding ``log.jsonl``) below ``roots``, labelled by folder name.
 
-    Defaults: the package's ``policies/`` folder and ``runs/`` in the working directory.
+    Defaults: the shipped policies' logs (``policies/logs/``; not the v1 ones in
+    ``policies/v1/logs/``) and ``runs/`` in the working directory.
     """
     if roots is None:
         from importlib import resources
 
-        roots = (Path(str(resources.files("formctl") / "policies")), Path("runs"))
+        roots = (Path(str(resources.files("formctl") / "policies" / "logs")), Path("runs"))
     found: dict[str, Path] = {}
     for root in roots:
         if root.is_dir():

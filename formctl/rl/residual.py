@@ -153,9 +153,16 @@ def load_corrector(path: str | Path, name: str | None = None) -> ResidualPolicy:
     return _policy_from(load_checkpoint_file(path), Path(path), name)
 
 
-def shipped_path(algo: str) -> Path:
-    """Path of the policy shipped inside the package: ``td3``, ``ddpg`` or ``td3_virtual``."""
-    return Path(str(resources.files("formctl") / "policies" / f"residual_{algo}.pt"))
+def shipped_path(algo: str, version: str | None = None) -> Path:
+    """Path of the policy shipped inside the package: ``td3``, ``ddpg`` or ``td3_virtual``.
+
+    ``version="v1"`` gives the first shipped policies (trained on random scenarios only), which
+    stay in the package and load by file (``--controller PATH``, `load_corrector`).
+    """
+    folder = resources.files("formctl") / "policies"
+    if version is not None:
+        folder = folder / version
+    return Path(str(folder / f"residual_{algo}.pt"))
 
 
 def load_shipped_td3() -> ResidualPolicy:

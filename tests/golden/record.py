@@ -24,6 +24,9 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 GOLDEN = HERE / "rollouts.npz"
+#: The TD3 policy the torch cases were recorded with: the first shipped one, kept by file when the
+#: shipped policies were retrained on the scenario families.
+TD3_V1 = str(HERE.parents[1] / "formctl" / "policies" / "v1" / "residual_td3.pt")
 
 
 def machine_signature() -> str:
@@ -56,9 +59,9 @@ def simulate_cases() -> dict[str, dict]:
         import torch  # noqa: F401
 
         cases["paper-td3-central-safe-noise"] = (
-            dict(guidance="paper", controller="residual-td3", filter="central", projection="safe-state", noise=True), 120
+            dict(guidance="paper", controller=TD3_V1, filter="central", projection="safe-state", noise=True), 120
         )
-        cases["paper-td3-nogate-state"] = (dict(guidance="paper", controller="residual-td3", gate="none"), 80)
+        cases["paper-td3-nogate-state"] = (dict(guidance="paper", controller=TD3_V1, gate="none"), 80)
     except ModuleNotFoundError:
         pass
     return cases
