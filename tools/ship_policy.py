@@ -45,6 +45,8 @@ def main() -> None:
     p.add_argument("--command", required=True, help="the command that made the run")
     p.add_argument("--selected-by", required=True, help="how this actor was chosen")
     p.add_argument("--based-on", type=float, default=0.0, help="wall time of the run it was fine-tuned from, s")
+    p.add_argument("--fine-tuned-from", default=None,
+                   help="the file it started from, where the run's --init-from names what is now another file")
     args = p.parse_args()
     run = args.file.parent
     config = json.loads((run / "config.json").read_text())
@@ -60,7 +62,7 @@ def main() -> None:
         "episode": episode, "env_steps": int(upto[-1]["env_steps"]) if upto else 0,
         "eval": next((e for e in evals if e["episode"] == episode), None),
         "command": args.command, "selected_by": args.selected_by,
-        "fine_tuned_from": config.get("init_actor"),
+        "fine_tuned_from": args.fine_tuned_from or config.get("init_actor"),
         "wall_time_at_selection_s": float(upto[-1]["wall_time"]) if upto else 0.0,
         "run_wall_time_s": run_wall, "run_episodes": int(log[-1]["episode"]) if log else 0,
         "fine_tuned_from_wall_time_s": args.based_on, "total_wall_time_s": args.based_on + run_wall,
