@@ -14,11 +14,10 @@ from __future__ import annotations
 import argparse
 import gzip
 import json
-import shutil
 from pathlib import Path
 from typing import Any
 
-from formctl.io import atomic_write
+from formctl.io import atomic_write, atomic_write_text
 from formctl.rl.curves import read_jsonl
 from formctl.rl.residual import load_checkpoint_file, load_corrector, save_policy, shipped_path
 
@@ -71,7 +70,7 @@ def main() -> None:
     save_policy(policy, shipped_path(args.algo))
     logs = shipped_path(args.algo).parent / "logs" / LOG_NAMES[args.algo]
     logs.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(run / "config.json", logs / "config.json")
+    atomic_write_text(logs / "config.json", (run / "config.json").read_text())
     for name, rows in (("log.jsonl", log), ("eval.jsonl", evals)):
         text = "".join(json.dumps(_rounded(r)) + "\n" for r in rows)
         with atomic_write(logs / f"{name}.gz") as fh, gzip.GzipFile(fileobj=fh, mode="wb", mtime=0) as gz:
