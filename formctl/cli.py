@@ -129,8 +129,24 @@ def one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split("\n")).strip() or type(exc).__name__
 
 
-if __name__ == "__main__":
+def run() -> None:
+    """Console entry point: `main`, then exit with its code.
+
+    After an interrupt (code 130) the process ends with ``os._exit``, skipping the interpreter's
+    teardown: a Ctrl-C that lands inside numba's LLVM compiler can leave it in a state whose
+    teardown crashes (seen once: SIGSEGV right after the "interrupted" line). Every result is
+    written atomically and every file is closed by then, so nothing is lost by skipping it.
+    """
     try:
-        sys.exit(main())
+        code = main()
     except KeyboardInterrupt:  # between the imports and main's own handler
-        sys.exit(130)
+        code = 130
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    run()

@@ -420,3 +420,15 @@ def test_a_run_killed_while_writing_its_first_manifest_can_be_rerun(tmp_path, ca
     (out / ".manifest.json.k1ll3d.tmp").write_text("{")  # what atomic_write leaves when killed mid-write
     rc, _ = cli(["run", "paper", "--episodes", "1", "--out", out], capsys)
     assert rc == 0 and (out / "manifest.json").exists() and not list(out.glob("*.tmp"))
+
+
+def test_the_console_entry_skips_teardown_after_an_interrupt_only():
+    """`formctl.cli.run` ends an interrupted process at once (exit 130, no interpreter teardown,
+    which can crash after a Ctrl-C inside numba's compiler) and exits normally otherwise."""
+    code = ("import atexit, sys; from formctl import cli; atexit.register(lambda: print('teardown'));"
+            "cli.main = lambda: int(sys.argv[1]); print('out', flush=False); cli.run()")
+    for rc, teardown in ((130, False), (0, True), (2, True)):
+        proc = subprocess.run([sys.executable, "-c", code, str(rc)], env=ENV, capture_output=True, text=True,
+                              timeout=120)
+        assert proc.returncode == rc and proc.stdout.startswith("out"), (rc, proc.stdout, proc.stderr)
+        assert ("teardown" in proc.stdout) == teardown
