@@ -123,4 +123,3 @@ def test_first_shipped_policies_still_load_by_file(algo):
     assert np.isfinite(r_old).all() and not np.allclose(r_old, r_new)
     spec = PipelineSpec(controller=str(shipped_path(algo, "v1")))
     assert build_pipeline(spec).corrector.meta == old.meta
-

@@ -46,6 +46,13 @@ def _goal_distance(poses: np.ndarray, world: World) -> np.ndarray:
     return np.linalg.norm(centroids(poses, world.formations) - world.goals, axis=-1)
 
 
+def _reset_base(gate: Gate) -> None:
+    """Reset ``gate``'s per-run state when it has any (stateless gates have no ``reset``)."""
+    reset = getattr(gate, "reset", None)
+    if reset is not None:
+        reset()
+
+
 def _smallest_margin(poses: np.ndarray, world: World, same: np.ndarray) -> np.ndarray:
     """Every robot's smallest margin, ``(B, N)`` metres: the row minima of `ProximityFadeGate.margins`.
 
@@ -93,9 +100,7 @@ class GoalFadeGate:
 
     def reset(self) -> None:
         """Reset the base gate's state, if it has any."""
-        reset = getattr(self.base, "reset", None)
-        if reset is not None:
-            reset()
+        _reset_base(self.base)
 
 
 @dataclass
@@ -164,9 +169,7 @@ class ProximityFadeGate:
     def reset(self) -> None:
         """Forget the last margins; reset the base gate's state, if it has any."""
         self._previous = None
-        reset = getattr(self.base, "reset", None)
-        if reset is not None:
-            reset()
+        _reset_base(self.base)
 
 
 @dataclass
@@ -228,9 +231,7 @@ class ProgressMonitorGate:
         self._since = None
         self._home = None
         self._rearmed = None
-        reset = getattr(self.base, "reset", None)
-        if reset is not None:
-            reset()
+        _reset_base(self.base)
 
     @property
     def rearmed(self) -> np.ndarray | None:
@@ -329,9 +330,7 @@ class ClearanceShieldGate:
 
     def reset(self) -> None:
         """Reset the base gate's state, if it has any."""
-        reset = getattr(self.base, "reset", None)
-        if reset is not None:
-            reset()
+        _reset_base(self.base)
 
     def gate(self, poses: np.ndarray, world: World) -> np.ndarray:
         """The base gate's ``lambda`` ``(B, N)``: without the controls there is nothing to predict."""
