@@ -376,11 +376,38 @@ def test_bad_shield_parameters_are_refused(kwargs, field):
         ClearanceShieldGate(ConstantGate(1.0), **kwargs)
 
 
-def test_shield_lets_a_rearmed_formation_close_in_down_to_the_floor():
-    # The guidance stands still; the residual drives robot 0 from 0.3 m of margin to 0.3 - v m
-    # in 1 s: cut, unless the monitor reports the formation re-armed (the guidance stalled too)
-    # and 0.3 - v stays above the floor.
-    world, poses = _lone_robot_at_obstacle(0.3)
+def _robot_facing_another_formation(gap: float):
+    """WORLD without obstacles, every robot 100 m away but robot 0 and one robot of another formation.
+
+    Robot 0 faces the other robot along -x, ``gap`` m beyond ``d_min``; the other stands still.
+    """
+    from dataclasses import replace
+
+    world = replace(WORLD, obstacles=WORLD.obstacles[:, :0])
+    group = world.formations.group
+    other = int(np.flatnonzero(group != group[0])[0])
+    poses = world.start.copy()
+    poses[0, :, :2] = 100.0 + 10.0 * np.arange(world.n_robots)[:, None]
+    poses[0, other] = (0.0, 0.0, 0.0)
+    poses[0, 0] = (world.d_min + gap, 0.0, np.pi)
+    return world, poses
+
+
+class _Rearmed:
+    """A base gate (lambda = 1) that reports formation 0 as re-armed by the progress monitor."""
+
+    def __init__(self, n_formations: int):
+        self.rearmed = np.array([[True] + [False] * (n_formations - 1)])
+
+    def gate(self, poses, world):
+        return np.ones(poses.shape[:2])
+
+
+def test_shield_lets_a_rearmed_formation_close_in_on_another_down_to_the_floor():
+    # The guidance stands still; the residual drives robot 0 from 0.3 m of margin to another
+    # formation's robot to 0.3 - v m in 1 s: cut, unless the monitor reports the formation
+    # re-armed (the guidance stalled too) and 0.3 - v stays above the floor.
+    world, poses = _robot_facing_another_formation(0.3)
     group = world.formations.group
     u_g = np.zeros((1, world.n_robots, 2))
 
@@ -389,18 +416,33 @@ def test_shield_lets_a_rearmed_formation_close_in_down_to_the_floor():
         out[0, 0, 0] = v
         return out
 
-    class Rearmed:
-        rearmed = np.array([[True] + [False] * (world.formations.n_formations - 1)])
-
-        def gate(self, poses, world):
-            return np.ones(poses.shape[:2])
-
     def kept(shield, v):
         return bool(np.all(shield.gate_actions(poses, world, u_g, toward(v))[0, group == 0] == 1.0))
 
-    assert ClearanceShieldGate(Rearmed()).floor == 0.25
+    rearmed = _Rearmed(world.formations.n_formations)
+    assert ClearanceShieldGate(rearmed).floor == 0.25
     assert not kept(ClearanceShieldGate(ConstantGate(1.0)), 0.04)  # not re-armed: no closing in
-    assert kept(ClearanceShieldGate(Rearmed()), 0.04)  # 0.26 m >= 0.25 m
-    assert not kept(ClearanceShieldGate(Rearmed()), 0.2)  # 0.10 m < 0.25 m
-    assert kept(ClearanceShieldGate(Rearmed(), floor=0.05), 0.2)
-    assert not kept(ClearanceShieldGate(Rearmed(), floor=None), 0.04)
+    assert kept(ClearanceShieldGate(rearmed), 0.04)  # 0.26 m >= 0.25 m
+    assert not kept(ClearanceShieldGate(rearmed), 0.2)  # 0.10 m < 0.25 m
+    assert kept(ClearanceShieldGate(rearmed, floor=0.05), 0.2)
+    assert not kept(ClearanceShieldGate(rearmed, floor=None), 0.04)
+    assert kept(ClearanceShieldGate(rearmed), -0.2)  # away from it: kept as for any formation
+
+
+@given(st.floats(0.0, 1.0), st.floats(0.01, 0.6))
+def test_shield_does_not_count_obstacles_for_a_rearmed_formation(gap, v):
+    # Robot 0 drives at an obstacle (gap m beyond its margin, v m/s) while the guidance stands
+    # still: a re-armed formation keeps its residual whatever the obstacle clearance becomes,
+    # any other is cut as soon as the residual closes in on it within the ramp.
+    world, poses = _lone_robot_at_obstacle(gap)
+    group = world.formations.group
+    u_g = np.zeros((1, world.n_robots, 2))
+    u_res = np.zeros_like(u_g)
+    u_res[0, 0, 0] = v
+    rearmed = ClearanceShieldGate(_Rearmed(world.formations.n_formations)).gate_actions(poses, world, u_g, u_res)
+    assert np.all(rearmed == 1.0)
+    plain = ClearanceShieldGate(ConstantGate(1.0)).gate_actions(poses, world, u_g, u_res)
+    assert np.all(plain[0, group == 0] == 0.0)
+    # floor=None: re-armed formations are shielded like the others
+    off = ClearanceShieldGate(_Rearmed(world.formations.n_formations), floor=None).gate_actions(poses, world, u_g, u_res)
+    np.testing.assert_array_equal(off, plain)

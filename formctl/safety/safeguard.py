@@ -53,11 +53,12 @@ def _reset_base(gate: Gate) -> None:
         reset()
 
 
-def _smallest_margin(poses: np.ndarray, world: World, same: np.ndarray) -> np.ndarray:
+def _smallest_margin(poses: np.ndarray, world: World, same: np.ndarray, obstacles: bool = True) -> np.ndarray:
     """Every robot's smallest margin, ``(B, N)`` metres: the row minima of `ProximityFadeGate.margins`.
 
     ``same`` is ``(N, N)``: ``inf`` for pairs of one formation (not counted), 0 otherwise. The
     smallest squared distance is taken first, so there is one square root per robot, not per pair.
+    Without ``obstacles`` only the margins to other formations' robots count.
     """
     x, y = poses[..., 0], poses[..., 1]
     out = np.full(x.shape, np.inf)
@@ -65,7 +66,7 @@ def _smallest_margin(poses: np.ndarray, world: World, same: np.ndarray) -> np.nd
         d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2 + same
         out = np.sqrt(d2.min(-1)) - world.d_min
     obs = world.obstacles
-    if obs.shape[1]:
+    if obstacles and obs.shape[1]:
         edge = np.sqrt((x[:, :, None] - obs[:, None, :, 0]) ** 2 + (y[:, :, None] - obs[:, None, :, 1]) ** 2) \
             - obs[:, None, :, 2] - world.d_safe
         out = np.minimum(out, edge.min(-1))
@@ -279,8 +280,9 @@ class ClearanceShieldGate:
     any of its robots meets on it: ``||p - o_l|| - r_l - d_safe`` to an obstacle, ``||p - p_j|| -
     d_min`` to a robot of another formation (`ProximityFadeGate.margins`), metres. A formation
     keeps ``lambda`` where its clearance under the proposal is at least ``min(clearance under the
-    guidance, ramp)`` (or, once the guidance alone has stalled too, at least ``floor``);
-    otherwise its robots get ``lambda = 0`` for that step.
+    guidance, ramp)``; otherwise its robots get ``lambda = 0`` for that step. Once the guidance
+    alone has stalled too (see ``floor``), only the margins to other formations' robots count,
+    and a clearance of at least ``floor`` is enough.
 
     The decision is per formation, not per robot, and the prediction runs the loop's state
     projection, because the projection moves a formation rigidly: a robot whose own residual is
@@ -306,8 +308,12 @@ class ClearanceShieldGate:
     floor : float or None
         For a formation that ``base`` reports as ``rearmed`` (`ProgressMonitorGate.rearmed`: it
         stalled under the guidance law alone, so the guidance's clearance is the clearance of a
-        deadlock), the residual is also kept while the predicted clearance stays at least
-        ``floor`` metres (None: never).
+        deadlock), only the margins to other formations' robots count, and the residual is also
+        kept while they stay at least ``floor`` metres (None: re-armed formations are shielded
+        like the others). Obstacles stop counting for them because a formation the guidance
+        holds against an obstacle stays there: the shield cut the residuals that would have
+        taken it past (clutter), and the contact-steps of those episodes were most of the
+        residual's excess over the guidance alone.
     """
 
     base: Gate
@@ -336,7 +342,8 @@ class ClearanceShieldGate:
         """The base gate's ``lambda`` ``(B, N)``: without the controls there is nothing to predict."""
         return self.base.gate(poses, world)
 
-    def predicted_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World) -> np.ndarray:
+    def predicted_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World,
+                            obstacles: bool = True) -> np.ndarray:
         """Smallest margin of every robot along its ``horizon``-second prediction, ``(B, N)`` metres.
 
         Parameters
@@ -346,6 +353,8 @@ class ClearanceShieldGate:
         controls : ndarray, shape (B, N, 2)
             Controls held over the horizon (m/s, rad/s; clipped to the bounds first).
         world : World
+        obstacles : bool
+            Count the margins to obstacles (False: only those to other formations' robots).
         """
         u = clip_controls(controls, world.v_max, world.omega_max)
         h = self.horizon / self.substeps
@@ -357,7 +366,7 @@ class ClearanceShieldGate:
             p = unicycle_step(p, u, h)
             if self.projection is not None:
                 p = self.projection.project(p, world)
-            worst = np.minimum(worst, _smallest_margin(p, world, same))
+            worst = np.minimum(worst, _smallest_margin(p, world, same, obstacles))
         return worst
 
     def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
@@ -375,15 +384,21 @@ class ClearanceShieldGate:
         b = poses.shape[0]
         # both predictions in one batch of 2B environments: half the per-call overhead
         twice = world.take(np.concatenate([np.arange(b), np.arange(b)]))
-        clearance = self.predicted_clearance(np.concatenate([poses, poses]),
-                                             np.concatenate([u_guide, u_guide + lam[..., None] * u_res]), twice)
-        per_formation = np.full((2 * b, world.formations.n_formations), np.inf)
-        np.minimum.at(per_formation, (slice(None), group), clearance)
-        alone, corrected = per_formation[:b], per_formation[b:]
+        both = np.concatenate([poses, poses]), np.concatenate([u_guide, u_guide + lam[..., None] * u_res]), twice
+
+        def per_formation(clearance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            out = np.full((2 * b, world.formations.n_formations), np.inf)
+            np.minimum.at(out, (slice(None), group), clearance)
+            return out[:b], out[b:]
+
+        alone, corrected = per_formation(self.predicted_clearance(*both))
         keep = corrected >= np.minimum(alone, self.ramp)
         rearmed = getattr(self.base, "rearmed", None)
-        if self.floor is not None and rearmed is not None and rearmed.shape == keep.shape:
-            keep |= rearmed & (corrected >= self.floor)
+        if self.floor is not None and rearmed is not None and rearmed.shape == keep.shape and rearmed.any():
+            # The guidance stalled there by itself: against an obstacle that is a local minimum of
+            # its field, which it does not leave, so obstacles stop counting (docs/rl.md).
+            alone, corrected = per_formation(self.predicted_clearance(*both, obstacles=False))
+            keep |= rearmed & ((corrected >= np.minimum(alone, self.ramp)) | (corrected >= self.floor))
         return np.where(keep[:, group], lam, 0.0)
 
 
