@@ -9,9 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 import formctl.runfolder as runfolder
-from formctl.analysis.family_table import Column, FamilyRow, FamilyTable, cell_text
+from formctl.analysis.family_table import Column, FamilyRow, FamilyTable, cell_text, paired_time_to_goal
 from formctl.analysis.tables import Row
 from formctl.cli import main
 from formctl.errors import ConfigError
@@ -51,6 +53,16 @@ def _check_against_cells(out: Path) -> dict:
                 assert st["time_to_goal"]["mean"] == pytest.approx(np.mean(ttg))
             assert cell["text"].startswith(f"{100 * success.mean():.1f} [")
     assert folders == FOLDERS
+    assert doc["baseline"] == "paper"
+    for r in doc["rows"]:  # the paired time to goal, recomputed from the two cells' files
+        base, res = (json.loads((out / r["cells"][k]["folder"] / "metrics.json").read_text())["episodes"]
+                     for k in ("paper", "residual-td3"))
+        both = [(a["time_to_goal"], b["time_to_goal"]) for a, b in zip(base, res) if a["success"] and b["success"]]
+        paired = r["cells"]["residual-td3"]["paired_time_to_goal"]
+        assert "paired_time_to_goal" not in r["cells"]["paper"] and paired["n"] == len(both)
+        if both:
+            assert (paired["baseline"], paired["other"]) == pytest.approx(tuple(np.mean(both, axis=0)))
+    assert "both finish" in (out / "families.md").read_text()
     return doc
 
 
@@ -135,3 +147,34 @@ def test_cells_show_the_ci_and_the_violations_when_a_filter_is_on():
                         with_violations=True)
     assert "x.safety_violations_mean" in table.csv().splitlines()[0]
     assert "safety-margin violations per episode" in table.markdown()
+
+
+def _episodes(outcomes):
+    return [{"seed": seed, "success": t is not None, "time_to_goal": t} for seed, t in outcomes]
+
+
+@given(st.dictionaries(st.integers(0, 30), st.one_of(st.none(), st.floats(1.0, 100.0)), max_size=20),
+       st.dictionaries(st.integers(0, 30), st.one_of(st.none(), st.floats(1.0, 100.0)), max_size=20))
+def test_paired_time_is_the_mean_over_the_seeds_both_finish(a, b):
+    pa = paired_time_to_goal(Row("g", "nominal", {}, _episodes(a.items())), Row("r", "nominal", {}, _episodes(b.items())))
+    both = sorted(k for k in a.keys() & b.keys() if a[k] is not None and b[k] is not None)
+    assert pa.n == len(both)
+    if both:
+        assert pa.baseline == pytest.approx(np.mean([a[k] for k in both]))
+        assert pa.other == pytest.approx(np.mean([b[k] for k in both]))
+    else:
+        assert np.isnan(pa.baseline) and pa.as_dict() == {"n": 0, "baseline": None, "other": None}
+
+
+def test_paired_time_compares_the_same_scenarios():
+    # The residual also finishes seed 3, a slow one: over its own successes it looks slower
+    # (30 s against 20 s), over the seeds both finish it is faster (15 against 20 s).
+    guid = Row("g", "nominal", {}, _episodes([(1, 20.0), (2, 20.0), (3, None)]))
+    res = Row("r", "nominal", {}, _episodes([(1, 15.0), (2, 15.0), (3, 60.0)]))
+    assert res.values("time_to_goal").mean() == pytest.approx(30.0)
+    p = paired_time_to_goal(guid, res)
+    assert (p.n, p.baseline, p.other) == (2, 20.0, 15.0)
+    table = FamilyTable([Column("g", "paper guidance alone", {}), Column("r", "+ r", {})],
+                        [FamilyRow("ring", 6, "nominal", {"g": guid, "r": res}, {})], baseline="g")
+    assert "| ring (6) | nominal | 20.0 / 15.0 (2) |" in table.paired_markdown()
+    assert FamilyTable(table.columns, table.rows).paired_markdown() == ""  # no baseline: no second table

@@ -23,7 +23,7 @@ import numpy as np
 from formctl.analysis.tables import Row, Stat
 from formctl.io import atomic_write_text
 
-__all__ = ["Column", "FamilyRow", "FamilyTable", "CELL_FIGURES", "cell_text"]
+__all__ = ["Column", "FamilyRow", "FamilyTable", "CELL_FIGURES", "cell_text", "PairedTime", "paired_time_to_goal"]
 
 #: The figures of a cell, in order (keys of `formctl.analysis.tables.FIGURES`); the last only with a filter.
 CELL_FIGURES = ("success", "time_to_goal", "collisions", "safety_violations")
@@ -107,6 +107,51 @@ def cell_text(row: Row, with_violations: bool = False) -> str:
     return txt
 
 
+@dataclass(frozen=True)
+class PairedTime:
+    """Mean time to goal over the episodes that two cells both finish, matched by seed.
+
+    Attributes
+    ----------
+    n : int
+        Seeds that both cells finished (reached every goal).
+    baseline, other : float
+        Mean time to goal of the baseline cell and of the other cell over those seeds, seconds
+        (NaN when ``n`` is 0).
+    """
+
+    n: int
+    baseline: float
+    other: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """``{"n", "baseline", "other"}`` with ``None`` for NaN."""
+        return {"n": self.n, "baseline": None if self.n == 0 else self.baseline,
+                "other": None if self.n == 0 else self.other}
+
+
+def paired_time_to_goal(baseline: Row, other: Row) -> PairedTime:
+    """Time to goal of ``baseline`` and ``other`` over the seeds both finish.
+
+    The mean over each cell's own successes compares different episodes when one controller
+    also finishes harder ones; over the common successes it compares the same scenarios.
+
+    Parameters
+    ----------
+    baseline, other : Row
+        Two cells of one row (episodes carry ``seed``, ``success``, ``time_to_goal``).
+    """
+    def done(row: Row) -> dict[int, float]:
+        return {int(e["seed"]): float(e["time_to_goal"]) for e in row.episodes
+                if e.get("success") and e.get("time_to_goal") is not None}
+
+    a, b = done(baseline), done(other)
+    both = sorted(a.keys() & b.keys())
+    if not both:
+        return PairedTime(0, float("nan"), float("nan"))
+    return PairedTime(len(both), float(np.mean([a[k] for k in both])), float(np.mean([b[k] for k in both])))
+
+
 @dataclass
 class FamilyTable:
     """The whole table: columns (controllers), rows (family, condition) and the run's settings.
@@ -119,12 +164,47 @@ class FamilyTable:
         Cells also show the safety-margin violations (a safety filter is on).
     meta : dict
         Settings recorded in the JSON document (episodes, seed, horizon, pipeline...).
+    baseline : str or None
+        Key of the column the others are compared with (the guidance law alone): its paired time
+        to goal with each other column (`paired_time_to_goal`) is added to the JSON cells and as a
+        second Markdown table. None: no comparison.
     """
 
     columns: list[Column]
     rows: list[FamilyRow]
     with_violations: bool = False
     meta: dict[str, Any] = field(default_factory=dict)
+    baseline: str | None = None
+
+    def _compared(self) -> list[Column]:
+        return [c for c in self.columns if self.baseline is not None and c.key != self.baseline]
+
+    def paired(self, row: FamilyRow, key: str) -> PairedTime | None:
+        """`paired_time_to_goal` of the baseline and column ``key`` in ``row`` (None without a baseline or data)."""
+        if self.baseline is None or key == self.baseline:
+            return None
+        base, cell = row.cells[self.baseline], row.cells[key]
+        if base.skipped or cell.skipped:
+            return None
+        return paired_time_to_goal(base, cell)
+
+    def paired_markdown(self) -> str:
+        """Second table: time to goal over the seeds both the baseline and each column finish ("" without a baseline)."""
+        cols = self._compared()
+        if not cols:
+            return ""
+        title = next(c.title for c in self.columns if c.key == self.baseline)
+        head = ["family", "condition"] + [c.title for c in cols]
+        lines = [f"Time to goal over the episodes that {title} and the column both finish (same seeds): "
+                 "baseline s / column s (episodes).", "",
+                 "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in self.rows:
+            cells = []
+            for c in cols:
+                p = self.paired(r, c.key)
+                cells.append("-" if p is None or p.n == 0 else f"{p.baseline:.1f} / {p.other:.1f} ({p.n})")
+            lines.append("| " + " | ".join([r.label, r.condition, *cells]) + " |")
+        return "\n".join(lines)
 
     def figures(self) -> tuple[str, ...]:
         """The figures of every cell: `CELL_FIGURES`, without the violations when no filter is on."""
@@ -178,9 +258,12 @@ class FamilyTable:
                                 "error": cell.skipped, "wall_time_s": cell.wall_time,
                                 "stats": {k: s.as_dict() for k, s in cell.stats().items()},
                                 "text": cell_text(cell, self.with_violations)}
+                paired = self.paired(r, c.key)
+                if paired is not None:
+                    cells[c.key]["paired_time_to_goal"] = paired.as_dict()
             rows.append({"family": r.family, "size": r.size, "condition": r.condition, "cells": cells})
         return {"columns": [{"key": c.key, "title": c.title, "spec": c.spec} for c in self.columns],
-                "rows": rows, **self.meta}
+                "rows": rows, "baseline": self.baseline, **self.meta}
 
     def write(self, out: str | Path, stem: str = "families") -> list[Path]:
         """Write ``<stem>.csv``, ``<stem>.json`` and ``<stem>.md`` into ``out``; returns their paths.
@@ -197,6 +280,7 @@ class FamilyTable:
         paths = [out / f"{stem}.csv", out / f"{stem}.json", out / f"{stem}.md"]
         atomic_write_text(paths[0], self.csv())
         atomic_write_text(paths[1], json.dumps(self.as_json(), indent=2) + "\n")
-        atomic_write_text(paths[2], self.markdown() + "\n")
+        paired = self.paired_markdown()
+        atomic_write_text(paths[2], self.markdown() + "\n" + (f"\n{paired}\n" if paired else ""))
         return paths
 

@@ -176,7 +176,9 @@ def run_families(args: argparse.Namespace) -> tuple[FamilyTable, dict[str, CellR
             "conditions": conds, "episodes_per_family": args.episodes, "seed": int(args.seed),
             "horizon": args.horizon, "cells": len(keys), "reused": len(keys) - len(todo), "failed": failed,
             "wall_time_s": round(time.perf_counter() - t0, 3)}
-    table = FamilyTable(columns, rows, with_violations=args.filter != "none", meta=meta)
+    baseline = columns[0].key if args.baseline == "guidance" and columns[0].spec["controller"] is None \
+        and any(c.spec["controller"] is not None for c in columns[1:]) else None
+    table = FamilyTable(columns, rows, with_violations=args.filter != "none", meta=meta, baseline=baseline)
     table.write(out, "families")
     return table, {k: results[k] for k in keys}
 
@@ -185,6 +187,8 @@ def main(args: argparse.Namespace) -> int:
     """``formctl eval ... --families``: run, print the Markdown table, write the files; failed cells exit 1."""
     table, results = run_families(args)
     print(table.markdown())
+    if table.baseline is not None:
+        print("\n" + table.paired_markdown())
     out = Path(args.out)
     print(f"wrote {out / 'families.md'}, families.csv and families.json ({len(results)} cells, "
           f"{table.meta['reused']} reused)")
