@@ -282,6 +282,20 @@ def test_no_regret_keeps_the_residual_to_the_goal_and_ends_an_orbit():
     assert np.all(lam[0, group != 0] == 1.0)
 
 
+@pytest.mark.parametrize("speed,handed_back", [(0.1, True), (0.3, False)])
+def test_no_regret_hands_a_crawling_formation_to_the_guidance(speed, handed_back):
+    # Formation 0 approaches its goal at ``speed`` m/s from 12 m away: below 2 m per 50 steps
+    # (0.2 m/s) it is stalled, above it keeps its residual.
+    gate = no_regret_gate(ConstantGate(1.0), shield=None)
+    group = WORLD.formations.group
+    assert gate.min_progress == 2.0 and gate.window == 50
+    for k in range(52):
+        d = np.array([[12.0 - speed * WORLD.dt * k, 12.0, 12.0 - 0.5 * WORLD.dt * k]])
+        lam = gate.gate(_at_distance(WORLD, d), WORLD)
+    assert np.all(lam[0, group == 0] == (0.0 if handed_back else 1.0))
+    assert np.all(lam[0, group == 1] == 0.0) and np.all(lam[0, group == 2] == 1.0)
+
+
 def _lone_robot_at_obstacle(gap: float):
     """WORLD with obstacle 0 only, every robot 100 m away but robot 0, which faces the obstacle ``gap`` m from its margin."""
     from dataclasses import replace

@@ -402,7 +402,7 @@ class ClearanceShieldGate:
         return np.where(keep[:, group], lam, 0.0)
 
 
-def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, min_progress: float = 0.25,
+def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, min_progress: float = 2.0,
                    settle: float = 0.0, rearm: bool = True, proximity: float | None = None, lookahead: float = 1.0,
                    shield: float | None = 1.0, ramp: float = 1.0, floor: float | None = 0.25,
                    projection: Projection | None = None) -> Gate:
@@ -413,7 +413,11 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
     the guidance cannot settle by itself (goals near walls and obstacles), while a formation that
     orbits its goal instead of settling is caught by the stall rule. The re-arming monitor gives
     the residual back to a formation that stalls under the guidance too (a deadlock the
-    guidance does not clear by itself). The clearance shield replaced the proximity fade of
+    guidance does not clear by itself). A formation counts as stalled when it comes closer by
+    less than 2 m in 50 steps (0.2 m/s, a fifth of the guidance's cruise speed): with 0.25 m,
+    a residual that crawled towards a gap at 0.07 m/s kept its formation for the whole approach
+    (TD3 took 44-46 s on gaps against the guidance's 27 s; with 2 m 34-37 s, docs/rl.md). The
+    clearance shield replaced the proximity fade of
     earlier versions: it cuts a residual only where it would bring a formation closer to a
     contact than the guidance alone, so it keeps residuals that steer away from obstacles
     (the ablation is in docs/rl.md).
