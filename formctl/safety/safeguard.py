@@ -53,24 +53,24 @@ def _reset_base(gate: Gate) -> None:
         reset()
 
 
-def _smallest_margin(poses: np.ndarray, world: World, same: np.ndarray, obstacles: bool = True) -> np.ndarray:
-    """Every robot's smallest margin, ``(B, N)`` metres: the row minima of `ProximityFadeGate.margins`.
+def _smallest_margins(poses: np.ndarray, world: World, same: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every robot's smallest margin to other formations' robots and to obstacles, two ``(B, N)`` arrays, metres.
 
-    ``same`` is ``(N, N)``: ``inf`` for pairs of one formation (not counted), 0 otherwise. The
-    smallest squared distance is taken first, so there is one square root per robot, not per pair.
-    Without ``obstacles`` only the margins to other formations' robots count.
+    Their minimum is the row minimum of `ProximityFadeGate.margins`. ``same`` is ``(N, N)``:
+    ``inf`` for pairs of one formation (not counted), 0 otherwise. The smallest squared distance
+    is taken first, so there is one square root per robot, not per pair.
     """
     x, y = poses[..., 0], poses[..., 1]
-    out = np.full(x.shape, np.inf)
+    robots = np.full(x.shape, np.inf)
     if np.isfinite(same).any():
         d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2 + same
-        out = np.sqrt(d2.min(-1)) - world.d_min
+        robots = np.sqrt(d2.min(-1)) - world.d_min
+    obstacles = np.full(x.shape, np.inf)
     obs = world.obstacles
-    if obstacles and obs.shape[1]:
-        edge = np.sqrt((x[:, :, None] - obs[:, None, :, 0]) ** 2 + (y[:, :, None] - obs[:, None, :, 1]) ** 2) \
-            - obs[:, None, :, 2] - world.d_safe
-        out = np.minimum(out, edge.min(-1))
-    return out
+    if obs.shape[1]:
+        obstacles = (np.sqrt((x[:, :, None] - obs[:, None, :, 0]) ** 2 + (y[:, :, None] - obs[:, None, :, 1]) ** 2)
+                     - obs[:, None, :, 2] - world.d_safe).min(-1)
+    return robots, obstacles
 
 
 @dataclass(frozen=True)
@@ -356,18 +356,25 @@ class ClearanceShieldGate:
         obstacles : bool
             Count the margins to obstacles (False: only those to other formations' robots).
         """
+        robots, obs = self._predicted_margins(poses, controls, world)
+        return np.minimum(robots, obs) if obstacles else robots
+
+    def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
+        """Smallest margins to other formations' robots and to obstacles along the prediction, two ``(B, N)``."""
         u = clip_controls(controls, world.v_max, world.omega_max)
         h = self.horizon / self.substeps
         group = world.formations.group
         same = np.where(group[:, None] == group[None, :], np.inf, 0.0)  # own formation: not counted
         p = poses
-        worst = np.full(poses.shape[:2], np.inf)
+        robots = np.full(poses.shape[:2], np.inf)
+        obs = np.full(poses.shape[:2], np.inf)
         for _ in range(self.substeps):
             p = unicycle_step(p, u, h)
             if self.projection is not None:
                 p = self.projection.project(p, world)
-            worst = np.minimum(worst, _smallest_margin(p, world, same, obstacles))
-        return worst
+            r, o = _smallest_margins(p, world, same)
+            robots, obs = np.minimum(robots, r), np.minimum(obs, o)
+        return robots, obs
 
     def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
         """``lambda`` per robot, ``(B, N)``: the base gate's, 0 in formations the residual would bring closer to contact.
@@ -391,13 +398,14 @@ class ClearanceShieldGate:
             np.minimum.at(out, (slice(None), group), clearance)
             return out[:b], out[b:]
 
-        alone, corrected = per_formation(self.predicted_clearance(*both))
+        robots, obs = self._predicted_margins(*both)
+        alone, corrected = per_formation(np.minimum(robots, obs))
         keep = corrected >= np.minimum(alone, self.ramp)
         rearmed = getattr(self.base, "rearmed", None)
         if self.floor is not None and rearmed is not None and rearmed.shape == keep.shape and rearmed.any():
             # The guidance stalled there by itself: against an obstacle that is a local minimum of
             # its field, which it does not leave, so obstacles stop counting (docs/rl.md).
-            alone, corrected = per_formation(self.predicted_clearance(*both, obstacles=False))
+            alone, corrected = per_formation(robots)
             keep |= rearmed & ((corrected >= np.minimum(alone, self.ramp)) | (corrected >= self.floor))
         return np.where(keep[:, group], lam, 0.0)
 
