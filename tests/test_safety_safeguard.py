@@ -384,7 +384,7 @@ def test_pipeline_hands_the_shield_the_controls():
 @pytest.mark.parametrize("kwargs,field", [(dict(horizon=0.0), "horizon"), (dict(horizon=np.inf), "horizon"),
                                           (dict(ramp=-1.0), "ramp"), (dict(ramp=np.nan), "ramp"),
                                           (dict(substeps=0), "substeps"), (dict(substeps=2.0), "substeps"),
-                                          (dict(floor=np.nan), "floor")])
+                                          (dict(floor=np.nan), "floor"), (dict(isolate=1), "isolate")])
 def test_bad_shield_parameters_are_refused(kwargs, field):
     with pytest.raises(ConfigError, match=f"gate.{field}"):
         ClearanceShieldGate(ConstantGate(1.0), **kwargs)
@@ -460,3 +460,27 @@ def test_shield_does_not_count_obstacles_for_a_rearmed_formation(gap, v):
     # floor=None: re-armed formations are shielded like the others
     off = ClearanceShieldGate(_Rearmed(world.formations.n_formations), floor=None).gate_actions(poses, world, u_g, u_res)
     np.testing.assert_array_equal(off, plain)
+
+
+@pytest.mark.parametrize("isolate", [True, False])
+def test_shield_keeps_a_braking_residual_that_only_the_joint_prediction_condemns(isolate):
+    # Robot 0 and a robot of another formation drive at each other at 0.2 m/s each, 0.8 m beyond
+    # d_min. Robot 0's residual brakes (-0.3 m/s), the other's closes in (+0.5 m/s). Jointly the
+    # pair closes at 0.6 m/s, worse than the guidance's 0.4, so both are cut; judged with the
+    # other formation under the guidance, robot 0's residual opens the gap (0.1 m/s) and is kept,
+    # and the pair with it alone is no worse off either.
+    world, poses = _robot_facing_another_formation(0.8)
+    group = world.formations.group
+    other = int(np.flatnonzero(group != group[0])[0])
+    u_g, u_res = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
+    u_g[0, [0, other], 0] = 0.2
+    u_res[0, 0, 0], u_res[0, other, 0] = -0.3, 0.5
+    lam = ClearanceShieldGate(ConstantGate(1.0), isolate=isolate).gate_actions(poses, world, u_g, u_res)
+    assert np.all(lam[0, group == group[other]] == 0.0)
+    assert np.all(lam[0, group == group[0]] == (1.0 if isolate else 0.0))
+    # whatever it keeps, every kept formation is no worse off than under the guidance alone
+    shield = ClearanceShieldGate(ConstantGate(1.0))
+    alone = shield.predicted_clearance(poses, u_g, world)[0]
+    final = shield.predicted_clearance(poses, u_g + lam[..., None] * u_res, world)[0]
+    for f in np.unique(group[lam[0] > 0]):
+        assert final[group == f].min() >= min(alone[group == f].min(), shield.ramp)

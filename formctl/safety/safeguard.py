@@ -28,6 +28,7 @@ environments restart one by one, refuse ``no-regret``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -314,6 +315,14 @@ class ClearanceShieldGate:
         holds against an obstacle stays there: the shield cut the residuals that would have
         taken it past (clutter), and the contact-steps of those episodes were most of the
         residual's excess over the guidance alone.
+    isolate : bool
+        In an environment where the joint prediction cuts a formation, judge each formation's
+        residual with the other formations under the guidance, keep those that leave every
+        formation no worse off, and keep that selection if all together they still do
+        (otherwise the joint decision stands). Judged only jointly, a formation whose residual
+        brakes is cut with one whose residual closes in (crossings near walls). Off by default:
+        on three blocks of seeds it did not lower the contacts overall and raised them on
+        rings (ablation (n) in docs/rl.md).
     """
 
     base: Gate
@@ -322,6 +331,7 @@ class ClearanceShieldGate:
     substeps: int = 5
     projection: Projection | None = None
     floor: float | None = 0.25
+    isolate: bool = False
     name: str = "clearance-shield"
 
     def __post_init__(self) -> None:
@@ -333,6 +343,8 @@ class ClearanceShieldGate:
             raise ConfigError(f"gate.floor: must be a finite distance (m) or None, got {self.floor}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
             raise ConfigError(f"gate.substeps: must be a positive number of steps, got {self.substeps!r}")
+        if not isinstance(self.isolate, (bool, np.bool_)):
+            raise ConfigError(f"gate.isolate: must be true or false, got {self.isolate!r}")
 
     def reset(self) -> None:
         """Reset the base gate's state, if it has any."""
@@ -388,26 +400,69 @@ class ClearanceShieldGate:
         """
         lam = self.base.gate(poses, world)
         group = world.formations.group
-        b = poses.shape[0]
-        # both predictions in one batch of 2B environments: half the per-call overhead
-        twice = world.take(np.concatenate([np.arange(b), np.arange(b)]))
-        both = np.concatenate([poses, poses]), np.concatenate([u_guide, u_guide + lam[..., None] * u_res]), twice
-
-        def per_formation(clearance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            out = np.full((2 * b, world.formations.n_formations), np.inf)
-            np.minimum.at(out, (slice(None), group), clearance)
-            return out[:b], out[b:]
-
-        robots, obs = self._predicted_margins(*both)
-        alone, corrected = per_formation(np.minimum(robots, obs))
-        keep = corrected >= np.minimum(alone, self.ramp)
+        b, m = poses.shape[0], world.formations.n_formations
+        proposal = u_guide + lam[..., None] * u_res
         rearmed = getattr(self.base, "rearmed", None)
-        if self.floor is not None and rearmed is not None and rearmed.shape == keep.shape and rearmed.any():
-            # The guidance stalled there by itself: against an obstacle that is a local minimum of
-            # its field, which it does not leave, so obstacles stop counting (docs/rl.md).
-            alone, corrected = per_formation(robots)
-            keep |= rearmed & ((corrected >= np.minimum(alone, self.ramp)) | (corrected >= self.floor))
+        if self.floor is None or rearmed is None or rearmed.shape != (b, m):
+            rearmed = np.zeros((b, m), dtype=bool)
+
+        def per_formation(margins: np.ndarray) -> np.ndarray:
+            out = np.full((margins.shape[0], m), np.inf)
+            np.minimum.at(out, (slice(None), group), margins)
+            return out
+
+        def predict(envs: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            robots, obs = self._predicted_margins(poses[envs], controls, world.take(envs))
+            return per_formation(np.minimum(robots, obs)), per_formation(robots)
+
+        # both predictions in one batch of 2B environments: half the per-call overhead
+        every = np.arange(b)
+        clear, robots = predict(np.concatenate([every, every]), np.concatenate([u_guide, proposal]))
+        alone, alone_robots = clear[:b], robots[:b]
+
+        def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray) -> np.ndarray:
+            keep = clear >= np.minimum(alone[envs], self.ramp)
+            if rearmed[envs].any():
+                # The guidance stalled there by itself: against an obstacle that is a local minimum of
+                # its field, which it does not leave, so obstacles stop counting (docs/rl.md).
+                keep |= rearmed[envs] & ((robots >= np.minimum(alone_robots[envs], self.ramp)) | (robots >= self.floor))
+            return keep
+
+        keep = no_worse(every, clear[b:], robots[b:])
+        if self.isolate:
+            moved = np.where(np.abs(u_res).max(-1) > 0, lam, 0.0)  # a cut changes only these robots
+            keep = self._isolated(keep, moved, proposal, u_guide, group, predict, no_worse)
         return np.where(keep[:, group], lam, 0.0)
+
+    @staticmethod
+    def _isolated(keep: np.ndarray, moved: np.ndarray, proposal: np.ndarray, u_guide: np.ndarray, group: np.ndarray,
+                  predict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+                  no_worse: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+        """Where the joint rule cut a formation, judge each residual with the other formations under the guidance.
+
+        A formation whose residual alone leaves every formation no worse off is selected; the
+        selection replaces the joint decision of its environment when, all selected residuals
+        together, every formation is still no worse off.
+        """
+        b, m = keep.shape
+        on = np.zeros((b, m))
+        np.maximum.at(on, (slice(None), group), moved)
+        on = on > 0
+        envs = np.flatnonzero((~keep & on).any(-1))
+        if not envs.size:
+            return keep
+        pair_env, pair_form = np.nonzero(on[envs])
+        pe = envs[pair_env]
+        alone_one = (group[None, :] == pair_form[:, None])[..., None]  # (pairs, N, 1): that formation's robots
+        clear, robots = predict(pe, np.where(alone_one, proposal[pe], u_guide[pe]))
+        harmless = no_worse(pe, clear, robots).all(-1)
+        chosen = keep & ~on  # formations without a residual: nothing to judge
+        chosen[pe[harmless], pair_form[harmless]] = True
+        clear, robots = predict(envs, np.where(chosen[envs][:, group][..., None], proposal[envs], u_guide[envs]))
+        together = no_worse(envs, clear, robots).all(-1)
+        keep = keep.copy()
+        keep[envs[together]] = chosen[envs[together]]
+        return keep
 
 
 def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, min_progress: float = 2.0,
