@@ -177,7 +177,7 @@ class FamilyTable:
     baseline: str | None = None
 
     def _compared(self) -> list[Column]:
-        return [c for c in self.columns if self.baseline is not None and c.key != self.baseline]
+        return [] if self.baseline is None else [c for c in self.columns if c.key != self.baseline]
 
     def paired(self, row: FamilyRow, key: str) -> PairedTime | None:
         """`paired_time_to_goal` of the baseline and column ``key`` in ``row`` (None without a baseline or data)."""

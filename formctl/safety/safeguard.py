@@ -354,8 +354,7 @@ class ClearanceShieldGate:
         """The base gate's ``lambda`` ``(B, N)``: without the controls there is nothing to predict."""
         return self.base.gate(poses, world)
 
-    def predicted_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World,
-                            obstacles: bool = True) -> np.ndarray:
+    def predicted_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World) -> np.ndarray:
         """Smallest margin of every robot along its ``horizon``-second prediction, ``(B, N)`` metres.
 
         Parameters
@@ -365,11 +364,8 @@ class ClearanceShieldGate:
         controls : ndarray, shape (B, N, 2)
             Controls held over the horizon (m/s, rad/s; clipped to the bounds first).
         world : World
-        obstacles : bool
-            Count the margins to obstacles (False: only those to other formations' robots).
         """
-        robots, obs = self._predicted_margins(poses, controls, world)
-        return np.minimum(robots, obs) if obstacles else robots
+        return np.minimum(*self._predicted_margins(poses, controls, world))
 
     def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
         """Smallest margins to other formations' robots and to obstacles along the prediction, two ``(B, N)``."""
@@ -411,16 +407,18 @@ class ClearanceShieldGate:
             np.minimum.at(out, (slice(None), group), margins)
             return out
 
-        def predict(envs: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def predict(envs: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+            """Per-formation clearance, and its robot-margin part where the re-armed rule needs it."""
             robots, obs = self._predicted_margins(poses[envs], controls, world.take(envs))
-            return per_formation(np.minimum(robots, obs)), per_formation(robots)
+            return per_formation(np.minimum(robots, obs)), per_formation(robots) if rearmed.any() else None
 
         # both predictions in one batch of 2B environments: half the per-call overhead
         every = np.arange(b)
         clear, robots = predict(np.concatenate([every, every]), np.concatenate([u_guide, proposal]))
-        alone, alone_robots = clear[:b], robots[:b]
+        alone = clear[:b]
+        alone_robots = None if robots is None else robots[:b]
 
-        def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray) -> np.ndarray:
+        def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray | None) -> np.ndarray:
             keep = clear >= np.minimum(alone[envs], self.ramp)
             if rearmed[envs].any():
                 # The guidance stalled there by itself: against an obstacle that is a local minimum of
@@ -428,7 +426,7 @@ class ClearanceShieldGate:
                 keep |= rearmed[envs] & ((robots >= np.minimum(alone_robots[envs], self.ramp)) | (robots >= self.floor))
             return keep
 
-        keep = no_worse(every, clear[b:], robots[b:])
+        keep = no_worse(every, clear[b:], None if robots is None else robots[b:])
         if self.isolate:
             moved = np.where(np.abs(u_res).max(-1) > 0, lam, 0.0)  # a cut changes only these robots
             keep = self._isolated(keep, moved, proposal, u_guide, group, predict, no_worse)
@@ -436,8 +434,8 @@ class ClearanceShieldGate:
 
     @staticmethod
     def _isolated(keep: np.ndarray, moved: np.ndarray, proposal: np.ndarray, u_guide: np.ndarray, group: np.ndarray,
-                  predict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
-                  no_worse: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+                  predict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]],
+                  no_worse: Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]) -> np.ndarray:
         """Where the joint rule cut a formation, judge each residual with the other formations under the guidance.
 
         A formation whose residual alone leaves every formation no worse off is selected; the
