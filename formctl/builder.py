@@ -12,7 +12,7 @@ from typing import Any
 
 from formctl.dynamics import GaussianDisturbance
 from formctl.errors import ConfigError
-from formctl.pipeline import Gate, Pipeline, Projection, UnicyclePlant
+from formctl.pipeline import Gate, Guidance, Pipeline, Projection, UnicyclePlant
 from formctl.registry import CHECKPOINT_LOADER, CONTROLLERS, FILTERS, GUIDANCE, PROJECTIONS, load_target, resolve
 
 __all__ = ["PipelineSpec", "build_pipeline", "make_gate", "PROJECTION_MODES", "FILTER_MODES", "GATE_MODES"]
@@ -20,6 +20,8 @@ __all__ = ["PipelineSpec", "build_pipeline", "make_gate", "PROJECTION_MODES", "F
 PROJECTION_MODES = ("state", "safe-state", "control", "off")
 GATE_MODES = ("min-rule", "none", "goal-fade", "fade", "shield", "no-regret")
 FILTER_MODES = ("none", "central", "decentral")
+#: Seconds the clearance shield runs a stateless guidance law as its backup (2 s left contacts near walls).
+BACKUP_HORIZON = 4.0
 
 
 @dataclass(frozen=True)
@@ -91,7 +93,7 @@ class PipelineSpec:
 
 
 def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection: Projection | None = None,
-              filtered: bool = False) -> Gate:
+              filtered: bool = False, guidance: Guidance | None = None) -> Gate:
     """The gate named ``name`` (one of `GATE_MODES`), over the min rule with ``scale`` (m) and ``lambda_min``.
 
     ``projection`` is the loop's state projection, which the ``no-regret`` gate's clearance
@@ -99,7 +101,11 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
     (a safety filter follows the gate) ``no-regret`` has no shield: the filter keeps the
     clearance itself, and a shield that predicts without it cuts residuals that the filter
     would make safe (docs/rl.md); ``shield`` (the clearance shield over the min rule alone, which
-    keeps no state and so can be trained under) is then the min rule.
+    keeps no state and so can be trained under) is then the min rule. A stateless ``guidance``
+    (one whose class sets ``stateless = True``, like the paper law) becomes the shield's backup:
+    it predicts one step of each candidate control and then 4 s of that law in closed loop
+    (`formctl.safety.safeguard.ClearanceShieldGate`); for other laws the shield holds the
+    control for 1 s.
     """
     from formctl.safety.gate import ConstantGate, ResidualGate
     from formctl.safety.safeguard import ClearanceShieldGate, GoalFadeGate, ProximityFadeGate, no_regret_gate
@@ -111,10 +117,12 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
         return GoalFadeGate(base)
     if name == "fade":
         return ProximityFadeGate(base, 1.0)
+    backup = guidance if getattr(guidance, "stateless", False) else None
+    horizon = 1.0 if backup is None else BACKUP_HORIZON
     if name == "shield":  # stateless, so training environments take it (no-regret's monitor is not)
-        return base if filtered else ClearanceShieldGate(base, projection=projection)
+        return base if filtered else ClearanceShieldGate(base, horizon, projection=projection, backup=backup)
     if name == "no-regret":
-        return no_regret_gate(base, projection=projection, shield=None if filtered else 1.0)
+        return no_regret_gate(base, projection=projection, shield=None if filtered else horizon, backup=backup)
     if name != "min-rule":
         raise ConfigError(f"--gate: unknown gate {name!r}; choose from {', '.join(GATE_MODES)}")
     return base
@@ -146,7 +154,8 @@ def build_pipeline(spec: PipelineSpec) -> Pipeline:
     elif spec.projection == "control":
         terms = (resolve("projection", "control", alpha=spec.alpha),)
     if corrector is not None:
-        gate = make_gate(spec.gate, spec.gate_scale, spec.lambda_min, projection, filtered=safety_filter is not None)
+        gate = make_gate(spec.gate, spec.gate_scale, spec.lambda_min, projection, filtered=safety_filter is not None,
+                         guidance=guidance)
     plant = UnicyclePlant(GaussianDisturbance() if spec.noise else None)
     return Pipeline(
         guidance=guidance,

@@ -132,7 +132,7 @@ class Controller:
         if not isinstance(gate, str):
             pipe = replace(pipe, gate=gate)
         elif pipe.corrector is not None:  # named: for the stages now in place (a filter drops the shield)
-            pipe = replace(pipe, gate=make_gate(gate, filtered=pipe.safety_filter is not None))
+            pipe = replace(pipe, gate=make_gate(gate, filtered=pipe.safety_filter is not None, guidance=pipe.guidance))
         self.pipeline: Pipeline = replace(pipe, projection=None)
         self.world = world
         self.last: StageRecord | None = None

@@ -351,13 +351,114 @@ def test_shield_keeps_a_formation_only_where_its_predicted_clearance_is_no_worse
     shield = ClearanceShieldGate(Fixed(), ramp=ramp)
     lam = shield.gate_actions(poses, WORLD, u_g, u_res)
     alone = shield.predicted_clearance(poses, u_g, WORLD)
-    corrected = shield.predicted_clearance(poses, u_g + base[..., None] * u_res, WORLD)
+    joint = shield.predicted_clearance(poses, u_g + base[..., None] * u_res, WORLD)
+    applied = shield.predicted_clearance(poses, u_g + lam[..., None] * u_res, WORLD)
+    passes = []
     for m in range(WORLD.formations.n_formations):
         robots = WORLD.formations.group == m
-        keep = corrected[0, robots].min() >= min(alone[0, robots].min(), ramp)
-        np.testing.assert_array_equal(lam[0, robots], base[0, robots] if keep else 0.0)
+        assert np.all((lam[0, robots] == base[0, robots]) | (lam[0, robots] == 0.0))  # all or nothing
+        passes.append(joint[0, robots].min() >= min(alone[0, robots].min(), ramp))
+        if lam[0, robots].max() > 0:
+            assert passes[-1]  # only what the joint prediction kept survives
+        # what is applied leaves no formation worse off, with or without its residual
+        assert applied[0, robots].min() >= min(alone[0, robots].min(), ramp)
+    if all(passes):
+        np.testing.assert_array_equal(lam, base)
     # no residual, nothing to cut
     np.testing.assert_array_equal(shield.gate_actions(poses, WORLD, u_g, np.zeros_like(u_res)), base)
+
+
+def _robots_in_a_row(*xs: float):
+    """WORLD without obstacles, every robot 100 m away but one robot of each of the first formations.
+
+    The robot of formation k stands at ``(xs[k], 0)`` facing +x; returns the world, poses and those robots.
+    """
+    from dataclasses import replace
+
+    world = replace(WORLD, obstacles=WORLD.obstacles[:, :0])
+    group = world.formations.group
+    poses = world.start.copy()
+    poses[0, :, :2] = 100.0 + 10.0 * np.arange(world.n_robots)[:, None]
+    robots = [int(np.flatnonzero(group == k)[0]) for k in range(len(xs))]
+    for r, x in zip(robots, xs, strict=True):
+        poses[0, r] = (x, 0.0, 0.0)
+    return world, poses, robots
+
+
+def test_shield_checks_the_selection_it_applies():
+    # a, b, c in a row, 0.5 and 0.4 m beyond d_min. a's residual follows b and b's drives at c
+    # (0.2 m/s each): jointly a loses nothing, b closes in on c and is cut. With b left to the
+    # guidance (standing still), a now closes in on b: the applied selection cuts a as well.
+    d = WORLD.d_min
+    world, poses, (a, b, c) = _robots_in_a_row(0.0, d + 0.5, 2 * d + 0.9)
+    group = world.formations.group
+    u_g, u_res = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
+    u_res[0, [a, b], 0] = 0.2
+    lam = ClearanceShieldGate(ConstantGate(1.0)).gate_actions(poses, world, u_g, u_res)
+    assert np.all(lam[0, group == group[a]] == 0.0) and np.all(lam[0, group == group[b]] == 0.0)
+    # a alone following b that drives away from it: nobody is worse off, both keep
+    u_res[0, c, 0] = 0.2
+    lam = ClearanceShieldGate(ConstantGate(1.0)).gate_actions(poses, world, u_g, u_res)
+    assert np.all(lam == 1.0)
+
+
+class _Hold:
+    """A stateless backup law that commands the same controls whatever the poses."""
+
+    stateless = True
+    name = "hold"
+
+    def __init__(self, controls):
+        self.controls = controls
+
+    def reset(self, world, poses):
+        return None
+
+    def command(self, poses, world, state):
+        return self.controls, None
+
+
+@given(st.floats(0.0, 0.6), st.floats(0.0, 0.6), st.sampled_from([0.2, 1.0, 4.0]))
+def test_backup_prediction_is_one_step_of_the_control_then_the_backup(v, v_backup, horizon):
+    world, poses = _lone_robot_at_obstacle(3.0)
+    controls, held = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
+    controls[0, 0, 0], held[0, 0, 0] = v, v_backup
+    shield = ClearanceShieldGate(ConstantGate(1.0), horizon=horizon, backup=_Hold(held))
+    clearance = shield.predicted_clearance(poses, controls, world)
+    steps = round(horizon / world.dt)
+    # straight at the obstacle: v for one step of dt, then the backup's v_backup for the horizon
+    assert clearance[0, 0] == pytest.approx(3.0 - (v + v_backup * steps) * world.dt, abs=1e-9)
+    # a backup that holds the candidate's control is the held prediction over (1 + steps) dt
+    same = ClearanceShieldGate(ConstantGate(1.0), horizon=horizon, backup=_Hold(controls))
+    plain = ClearanceShieldGate(ConstantGate(1.0), horizon=(1 + steps) * world.dt, substeps=1 + steps)
+    np.testing.assert_allclose(same.predicted_clearance(poses, controls, world),
+                               plain.predicted_clearance(poses, controls, world), atol=1e-12)
+
+
+def test_backup_shield_judges_where_the_guidance_goes_from_the_next_state():
+    # Robot 0 drives at an obstacle 0.3 m beyond its margin (0.3 m/s) and the backup stops: the
+    # guidance's step leaves 0.24 m, a braking residual 0.3 m (kept), one that speeds up 0.18 m (cut).
+    world, poses = _lone_robot_at_obstacle(0.3)
+    group = world.formations.group
+    u_g = np.zeros((1, world.n_robots, 2))
+    u_g[0, 0, 0] = 0.3
+    brake, push = np.zeros_like(u_g), np.zeros_like(u_g)
+    brake[0, 0, 0], push[0, 0, 0] = -0.3, 0.3
+    shield = ClearanceShieldGate(ConstantGate(1.0), horizon=4.0, backup=_Hold(np.zeros_like(u_g)))
+    assert np.all(shield.gate_actions(poses, world, u_g, brake) == 1.0)
+    lam = shield.gate_actions(poses, world, u_g, push)
+    assert np.all(lam[0, group == 0] == 0.0) and np.all(lam[0, group != 0] == 1.0)
+
+
+def test_make_gate_gives_the_shield_a_stateless_guidance_as_backup():
+    from formctl.builder import BACKUP_HORIZON
+
+    paper = build_pipeline(PipelineSpec(controller="zero", gate="no-regret"))
+    assert paper.gate.backup is paper.guidance and paper.gate.horizon == BACKUP_HORIZON
+    virtual = build_pipeline(PipelineSpec(controller="zero", gate="no-regret", guidance="virtual"))
+    assert virtual.gate.backup is None and virtual.gate.horizon == 1.0
+    shield = build_pipeline(PipelineSpec(controller="zero", gate="shield"))
+    assert shield.gate.backup is shield.guidance
 
 
 def test_pipeline_hands_the_shield_the_controls():
@@ -384,7 +485,8 @@ def test_pipeline_hands_the_shield_the_controls():
 @pytest.mark.parametrize("kwargs,field", [(dict(horizon=0.0), "horizon"), (dict(horizon=np.inf), "horizon"),
                                           (dict(ramp=-1.0), "ramp"), (dict(ramp=np.nan), "ramp"),
                                           (dict(substeps=0), "substeps"), (dict(substeps=2.0), "substeps"),
-                                          (dict(floor=np.nan), "floor"), (dict(isolate=1), "isolate")])
+                                          (dict(floor=np.nan), "floor"), (dict(isolate=1), "isolate"),
+                                          (dict(backup="paper"), "backup")])
 def test_bad_shield_parameters_are_refused(kwargs, field):
     with pytest.raises(ConfigError, match=f"gate.{field}"):
         ClearanceShieldGate(ConstantGate(1.0), **kwargs)
@@ -484,3 +586,26 @@ def test_shield_keeps_a_braking_residual_that_only_the_joint_prediction_condemns
     final = shield.predicted_clearance(poses, u_g + lam[..., None] * u_res, world)[0]
     for f in np.unique(group[lam[0] > 0]):
         assert final[group == f].min() >= min(alone[group == f].min(), shield.ramp)
+
+
+def test_no_regret_td3_makes_no_contact_on_near_wall_crossings_the_held_shield_let_through():
+    # Seeds where TD3 under the 1 s held-control shield touched another formation near the wall
+    # (the guidance alone touches nothing on 1000 such seeds): the backup shield keeps them clear.
+    pytest.importorskip("torch")
+    from formctl.evaluation import noise_rng, scenario_configs
+
+    seeds = [170057, 170234, 170543]
+    world = build_world([scenario_configs("family:near-wall", 1, s)[0] for s in seeds])
+    pipe = build_pipeline(PipelineSpec(controller="residual-td3", gate="no-regret"))
+    roll = simulate(world, pipe, rng=[noise_rng(s) for s in seeds], horizon=120)
+    assert [roll.episode(j)["collisions"] for j in range(len(seeds))] == [0, 0, 0]
+    held = _held_shield(pipe)
+    roll = simulate(world, held, rng=[noise_rng(s) for s in seeds], horizon=120)
+    assert sum(roll.episode(j)["collisions"] for j in range(len(seeds))) > 0  # the case is real
+
+
+def _held_shield(pipe):
+    """``pipe`` with the 1 s held-control shield of earlier versions (no backup)."""
+    from dataclasses import replace
+
+    return replace(pipe, gate=replace(pipe.gate, backup=None, horizon=1.0))

@@ -12,6 +12,7 @@ being the heading error. No per-shape code.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -84,6 +85,8 @@ class PotentialFieldGuidance:
 
     gains: PotentialFieldGains = PotentialFieldGains()
     name: str = "paper"
+    #: ``command`` needs no state: the clearance shield may run it as its backup (`formctl.builder.make_gate`).
+    stateless: ClassVar[bool] = True
 
     def reset(self, world: World, poses: np.ndarray) -> None:
         """Stateless: returns ``None`` (after checking ``poses``)."""

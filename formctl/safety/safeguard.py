@@ -15,9 +15,10 @@ would not make. Four composable gates bound that regret:
   around the goal); re-armed (as in ``no-regret``), it switches the residual back on when the
   formation stalls under the guidance law as well, so a deadlock of the guidance is not made
   permanent;
-* `ClearanceShieldGate` (an `formctl.pipeline.ActionGate`: it sees the controls) predicts one
-  second ahead under the guidance alone and under the gated residual, and zeroes a formation's
-  residual when it would bring the formation closer to a contact than the guidance would.
+* `ClearanceShieldGate` (an `formctl.pipeline.ActionGate`: it sees the controls) predicts the
+  guidance alone and the gated residual (one step, then the guidance law as the backup for 4 s;
+  or the control held for 1 s), and zeroes a formation's residual when it would bring the
+  formation closer to a contact than the guidance would.
 
 ``no-regret`` (`no_regret_gate`) is the shield over the re-arming monitor over the paper's min
 rule. The monitor and the look-ahead keep a little state per environment (goal distances, the
@@ -36,7 +37,7 @@ import numpy as np
 from formctl.dynamics import clip_controls, unicycle_step
 from formctl.errors import ConfigError
 from formctl.kabsch import centroids
-from formctl.pipeline import Gate, Projection
+from formctl.pipeline import Gate, Guidance, Projection
 from formctl.world import World
 
 __all__ = ["GoalFadeGate", "ProximityFadeGate", "ProgressMonitorGate", "ClearanceShieldGate", "no_regret_gate"]
@@ -274,16 +275,35 @@ class ProgressMonitorGate:
 class ClearanceShieldGate:
     """Keep a formation's residual only where it leaves the formation's predicted clearance no worse.
 
-    Every call predicts each robot's path ``horizon`` seconds ahead twice, holding the control
-    constant (the unicycle of Eq. (1) in ``substeps`` steps, each followed by ``projection`` when
-    one is given): under the guidance law's ``u_g`` and under the gated proposal
-    ``u_g + lambda * u_res``. A formation's clearance along a prediction is the smallest margin
+    Every call predicts each robot's path twice: from the guidance law's ``u_g`` and from the
+    gated proposal ``u_g + lambda * u_res``. With a ``backup`` law (the loop's guidance, as
+    `no_regret_gate` is built by `formctl.builder.make_gate` for a stateless guidance) the
+    prediction applies the control for one step of ``world.dt`` and then runs the backup law in
+    closed loop for ``horizon`` seconds; without one it holds the control constant for
+    ``horizon`` seconds, in ``substeps`` steps. Every predicted step is the unicycle of Eq. (1)
+    followed by ``projection`` when one is given. A formation's clearance along a prediction is the smallest margin
     any of its robots meets on it: ``||p - o_l|| - r_l - d_safe`` to an obstacle, ``||p - p_j|| -
     d_min`` to a robot of another formation (`ProximityFadeGate.margins`), metres. A formation
     keeps ``lambda`` where its clearance under the proposal is at least ``min(clearance under the
     guidance, ramp)``; otherwise its robots get ``lambda = 0`` for that step. Once the guidance
     alone has stalled too (see ``floor``), only the margins to other formations' robots count,
     and a clearance of at least ``floor`` is enough.
+
+    The selection that is applied is the one that was checked: a formation's residual can move
+    the others (their guidance reacts to it), so after the first decision the kept residuals
+    are predicted together, with the cut formations under the guidance, and every formation,
+    with or without a residual, must still pass; kept formations that fail are cut, and if only
+    formations without a residual fail, the environment's residuals are all cut; this repeats
+    until the selection passes (the empty selection is the guidance alone and always passes).
+
+    Why the backup prediction: a residual judged by a constant-control prediction can lead,
+    step by step, each step no worse than the guidance from where it stands, into a state from
+    which the guidance law itself makes a contact (crossings near walls: 14 contact episodes in
+    1000 against the guidance's 0, ablation (o) in docs/rl.md). Judged as "one step of the
+    proposal, then the guidance", a kept step leaves the guidance's own prediction from the
+    next state at least as clear as it was (that prediction is the tail of the one just
+    checked, in the nominal model), so the clearance that the guidance would keep from the
+    start is not lost (model predictive shielding with the guidance as the backup).
 
     The decision is per formation, not per robot, and the prediction runs the loop's state
     projection, because the projection moves a formation rigidly: a robot whose own residual is
@@ -298,11 +318,11 @@ class ClearanceShieldGate:
     base : Gate
         The gate whose ``lambda`` is kept or zeroed (e.g. the progress monitor over the min rule).
     horizon : float
-        Prediction length, seconds.
+        Prediction length, seconds (after the first step, with a ``backup``).
     ramp : float
         Clearance beyond which a formation's residual is never cut, metres.
     substeps : int
-        Euler steps of the prediction.
+        Euler steps of the prediction without a ``backup``.
     projection : Projection or None
         The state projection the loop applies after the plant (`formctl.builder.build_pipeline`
         passes its own); ``None`` predicts each robot on its own.
@@ -315,6 +335,9 @@ class ClearanceShieldGate:
         holds against an obstacle stays there: the shield cut the residuals that would have
         taken it past (clutter), and the contact-steps of those episodes were most of the
         residual's excess over the guidance alone.
+    backup : Guidance or None
+        A stateless guidance law (its ``command`` takes ``None`` for its state) to predict with
+        after the first step; None: hold the control for the whole horizon.
     isolate : bool
         In an environment where the joint prediction cuts a formation, judge each formation's
         residual with the other formations under the guidance, keep those that leave every
@@ -332,6 +355,7 @@ class ClearanceShieldGate:
     projection: Projection | None = None
     floor: float | None = 0.25
     isolate: bool = False
+    backup: Guidance | None = None
     name: str = "clearance-shield"
 
     def __post_init__(self) -> None:
@@ -345,6 +369,8 @@ class ClearanceShieldGate:
             raise ConfigError(f"gate.substeps: must be a positive number of steps, got {self.substeps!r}")
         if not isinstance(self.isolate, (bool, np.bool_)):
             raise ConfigError(f"gate.isolate: must be true or false, got {self.isolate!r}")
+        if self.backup is not None and not callable(getattr(self.backup, "command", None)):
+            raise ConfigError(f"gate.backup: must be a guidance law (with a command method) or None, got {self.backup!r}")
 
     def reset(self) -> None:
         """Reset the base gate's state, if it has any."""
@@ -370,13 +396,18 @@ class ClearanceShieldGate:
     def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
         """Smallest margins to other formations' robots and to obstacles along the prediction, two ``(B, N)``."""
         u = clip_controls(controls, world.v_max, world.omega_max)
-        h = self.horizon / self.substeps
         group = world.formations.group
         same = np.where(group[:, None] == group[None, :], np.inf, 0.0)  # own formation: not counted
-        p = poses
         robots = np.full(poses.shape[:2], np.inf)
         obs = np.full(poses.shape[:2], np.inf)
-        for _ in range(self.substeps):
+        if self.backup is None:
+            steps, h = self.substeps, self.horizon / self.substeps
+        else:
+            steps, h = 1 + max(1, round(self.horizon / world.dt)), world.dt
+        p = poses
+        for k in range(steps):
+            if k and self.backup is not None:
+                u = clip_controls(self.backup.command(p, world, None)[0], world.v_max, world.omega_max)
             p = unicycle_step(p, u, h)
             if self.projection is not None:
                 p = self.projection.project(p, world)
@@ -418,19 +449,51 @@ class ClearanceShieldGate:
         alone = clear[:b]
         alone_robots = None if robots is None else robots[:b]
 
-        def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray | None) -> np.ndarray:
+        def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray | None,
+                     lenient: np.ndarray | None = None) -> np.ndarray:
             keep = clear >= np.minimum(alone[envs], self.ramp)
-            if rearmed[envs].any():
+            lenient = rearmed[envs] if lenient is None else lenient
+            if lenient.any():
                 # The guidance stalled there by itself: against an obstacle that is a local minimum of
                 # its field, which it does not leave, so obstacles stop counting (docs/rl.md).
-                keep |= rearmed[envs] & ((robots >= np.minimum(alone_robots[envs], self.ramp)) | (robots >= self.floor))
+                keep |= lenient & ((robots >= np.minimum(alone_robots[envs], self.ramp)) | (robots >= self.floor))
             return keep
 
         keep = no_worse(every, clear[b:], None if robots is None else robots[b:])
+        moved = np.where(np.abs(u_res).max(-1) > 0, lam, 0.0)  # a cut changes only these robots
         if self.isolate:
-            moved = np.where(np.abs(u_res).max(-1) > 0, lam, 0.0)  # a cut changes only these robots
             keep = self._isolated(keep, moved, proposal, u_guide, group, predict, no_worse)
-        return np.where(keep[:, group], lam, 0.0)
+        return np.where(self._verified(keep, moved, rearmed, proposal, u_guide, group, predict, no_worse)[:, group],
+                        lam, 0.0)
+
+    @staticmethod
+    def _verified(keep: np.ndarray, moved: np.ndarray, rearmed: np.ndarray, proposal: np.ndarray, u_guide: np.ndarray,
+                  group: np.ndarray, predict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]],
+                  no_worse: Callable[..., np.ndarray]) -> np.ndarray:
+        """Cut residuals until the selection that is applied passes for every formation of its environment.
+
+        A formation without a residual is judged like a re-armed one while a re-armed formation's
+        residual is selected beside it: a re-armed formation may close in on other formations'
+        robots down to ``floor``, and that margin is theirs too.
+        """
+        b, m = keep.shape
+        on = np.zeros((b, m))
+        np.maximum.at(on, (slice(None), group), moved)
+        on = on > 0
+        chosen = keep & on
+        envs = np.flatnonzero(chosen.any(-1) & (~keep).any(-1))  # elsewhere the selection was judged as it will run
+        for _ in range(m):
+            if not envs.size:
+                break
+            clear, robots = predict(envs, np.where(chosen[envs][:, group][..., None], proposal[envs], u_guide[envs]))
+            sel = chosen[envs]
+            fail = ~no_worse(envs, clear, robots, rearmed[envs] | (~sel & (sel & rearmed[envs]).any(-1, keepdims=True)))
+            guilty = fail & sel
+            bad = fail.any(-1)
+            chosen[envs[bad]] &= ~np.where(guilty[bad].any(-1, keepdims=True), guilty[bad], True)
+            envs = envs[bad & chosen[envs].any(-1)]
+        chosen[envs] = False  # not settled within m rounds: the guidance alone
+        return chosen | (keep & ~on)
 
     @staticmethod
     def _isolated(keep: np.ndarray, moved: np.ndarray, proposal: np.ndarray, u_guide: np.ndarray, group: np.ndarray,
@@ -466,7 +529,7 @@ class ClearanceShieldGate:
 def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, min_progress: float = 2.0,
                    settle: float = 0.0, rearm: bool = True, proximity: float | None = None, lookahead: float = 1.0,
                    shield: float | None = 1.0, ramp: float = 1.0, floor: float | None = 0.25,
-                   projection: Projection | None = None) -> Gate:
+                   projection: Projection | None = None, backup: Guidance | None = None) -> Gate:
     """The safeguard of ``--gate no-regret``: the clearance shield over the re-arming progress monitor over ``base``.
 
     The defaults leave the last metres to the residual: handing them to the guidance law (a goal
@@ -501,9 +564,13 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
         `ClearanceShieldGate` ramp and floor, metres.
     projection : Projection or None
         The loop's state projection, for the shield's prediction.
+    backup : Guidance or None
+        The shield's backup law (`ClearanceShieldGate`; `formctl.builder.make_gate` passes the
+        loop's guidance, with ``shield = 4`` s, when it is stateless).
     """
     inner: Gate = base if proximity is None else ProximityFadeGate(base, proximity, lookahead)
     if fade is not None:
         inner = GoalFadeGate(inner, fade)
     monitor = ProgressMonitorGate(inner, window, min_progress, settle, rearm=rearm)
-    return monitor if shield is None else ClearanceShieldGate(monitor, shield, ramp, projection=projection, floor=floor)
+    return monitor if shield is None else ClearanceShieldGate(monitor, shield, ramp, projection=projection, floor=floor,
+                                                              backup=backup)
