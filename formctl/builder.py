@@ -103,9 +103,8 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
     would make safe (docs/rl.md); ``shield`` (the clearance shield over the min rule alone, which
     keeps no state and so can be trained under) is then the min rule. A stateless ``guidance``
     (one whose class sets ``stateless = True``, like the paper law) becomes the shield's backup:
-    it predicts one step of each candidate control and then 4 s of that law in closed loop
-    (`formctl.safety.safeguard.ClearanceShieldGate`); for other laws the shield holds the
-    control for 1 s.
+    besides holding each candidate control for 1 s, it predicts one step of it and then 4 s of
+    that law in closed loop (`formctl.safety.safeguard.ClearanceShieldGate`).
     """
     from formctl.safety.gate import ConstantGate, ResidualGate
     from formctl.safety.safeguard import ClearanceShieldGate, GoalFadeGate, ProximityFadeGate, no_regret_gate
@@ -118,11 +117,12 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
     if name == "fade":
         return ProximityFadeGate(base, 1.0)
     backup = guidance if getattr(guidance, "stateless", False) else None
-    horizon = 1.0 if backup is None else BACKUP_HORIZON
     if name == "shield":  # stateless, so training environments take it (no-regret's monitor is not)
-        return base if filtered else ClearanceShieldGate(base, horizon, projection=projection, backup=backup)
+        return base if filtered else ClearanceShieldGate(base, projection=projection, backup=backup,
+                                                         backup_horizon=BACKUP_HORIZON)
     if name == "no-regret":
-        return no_regret_gate(base, projection=projection, shield=None if filtered else horizon, backup=backup)
+        return no_regret_gate(base, projection=projection, shield=None if filtered else 1.0, backup=backup,
+                              backup_horizon=BACKUP_HORIZON)
     if name != "min-rule":
         raise ConfigError(f"--gate: unknown gate {name!r}; choose from {', '.join(GATE_MODES)}")
     return base

@@ -423,28 +423,34 @@ def test_backup_prediction_is_one_step_of_the_control_then_the_backup(v, v_backu
     world, poses = _lone_robot_at_obstacle(3.0)
     controls, held = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
     controls[0, 0, 0], held[0, 0, 0] = v, v_backup
-    shield = ClearanceShieldGate(ConstantGate(1.0), horizon=horizon, backup=_Hold(held))
-    clearance = shield.predicted_clearance(poses, controls, world)
+    shield = ClearanceShieldGate(ConstantGate(1.0), backup=_Hold(held), backup_horizon=horizon)
+    clearance = shield.backup_clearance(poses, controls, world)
     steps = round(horizon / world.dt)
     # straight at the obstacle: v for one step of dt, then the backup's v_backup for the horizon
     assert clearance[0, 0] == pytest.approx(3.0 - (v + v_backup * steps) * world.dt, abs=1e-9)
     # a backup that holds the candidate's control is the held prediction over (1 + steps) dt
-    same = ClearanceShieldGate(ConstantGate(1.0), horizon=horizon, backup=_Hold(controls))
+    same = ClearanceShieldGate(ConstantGate(1.0), backup=_Hold(controls), backup_horizon=horizon)
     plain = ClearanceShieldGate(ConstantGate(1.0), horizon=(1 + steps) * world.dt, substeps=1 + steps)
-    np.testing.assert_allclose(same.predicted_clearance(poses, controls, world),
+    np.testing.assert_allclose(same.backup_clearance(poses, controls, world),
                                plain.predicted_clearance(poses, controls, world), atol=1e-12)
+    with pytest.raises(ConfigError, match="gate.backup"):
+        plain.backup_clearance(poses, controls, world)
 
 
 def test_backup_shield_judges_where_the_guidance_goes_from_the_next_state():
-    # Robot 0 drives at an obstacle 0.3 m beyond its margin (0.3 m/s) and the backup stops: the
-    # guidance's step leaves 0.24 m, a braking residual 0.3 m (kept), one that speeds up 0.18 m (cut).
-    world, poses = _lone_robot_at_obstacle(0.3)
+    # Robot 0 drives at an obstacle 2 m beyond its margin at 0.3 m/s; the guidance (the
+    # backup) would then speed up to 0.5 m/s for 4 s and reach it. Held for 1 s, a residual of
+    # +0.2 m/s stays beyond the 1 m ramp and passes; one step of it followed by the backup
+    # ends 0.04 m closer than the guidance's own step, so it is cut. A braking residual passes.
+    world, poses = _lone_robot_at_obstacle(2.0)
     group = world.formations.group
-    u_g = np.zeros((1, world.n_robots, 2))
-    u_g[0, 0, 0] = 0.3
+    u_g, fast = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
+    u_g[0, 0, 0], fast[0, 0, 0] = 0.3, 0.5
     brake, push = np.zeros_like(u_g), np.zeros_like(u_g)
-    brake[0, 0, 0], push[0, 0, 0] = -0.3, 0.3
-    shield = ClearanceShieldGate(ConstantGate(1.0), horizon=4.0, backup=_Hold(np.zeros_like(u_g)))
+    brake[0, 0, 0], push[0, 0, 0] = -0.2, 0.2
+    held = ClearanceShieldGate(ConstantGate(1.0))
+    assert np.all(held.gate_actions(poses, world, u_g, push) == 1.0)
+    shield = ClearanceShieldGate(ConstantGate(1.0), backup=_Hold(fast))
     assert np.all(shield.gate_actions(poses, world, u_g, brake) == 1.0)
     lam = shield.gate_actions(poses, world, u_g, push)
     assert np.all(lam[0, group == 0] == 0.0) and np.all(lam[0, group != 0] == 1.0)
@@ -454,7 +460,8 @@ def test_make_gate_gives_the_shield_a_stateless_guidance_as_backup():
     from formctl.builder import BACKUP_HORIZON
 
     paper = build_pipeline(PipelineSpec(controller="zero", gate="no-regret"))
-    assert paper.gate.backup is paper.guidance and paper.gate.horizon == BACKUP_HORIZON
+    assert paper.gate.backup is paper.guidance and paper.gate.backup_horizon == BACKUP_HORIZON
+    assert paper.gate.horizon == 1.0
     virtual = build_pipeline(PipelineSpec(controller="zero", gate="no-regret", guidance="virtual"))
     assert virtual.gate.backup is None and virtual.gate.horizon == 1.0
     shield = build_pipeline(PipelineSpec(controller="zero", gate="shield"))
@@ -486,7 +493,8 @@ def test_pipeline_hands_the_shield_the_controls():
                                           (dict(ramp=-1.0), "ramp"), (dict(ramp=np.nan), "ramp"),
                                           (dict(substeps=0), "substeps"), (dict(substeps=2.0), "substeps"),
                                           (dict(floor=np.nan), "floor"), (dict(isolate=1), "isolate"),
-                                          (dict(backup="paper"), "backup")])
+                                          (dict(backup="paper"), "backup"), (dict(backup_horizon=0.0), "backup_horizon"),
+                                          (dict(backup_ramp=-0.1), "backup_ramp")])
 def test_bad_shield_parameters_are_refused(kwargs, field):
     with pytest.raises(ConfigError, match=f"gate.{field}"):
         ClearanceShieldGate(ConstantGate(1.0), **kwargs)
@@ -608,4 +616,4 @@ def _held_shield(pipe):
     """``pipe`` with the 1 s held-control shield of earlier versions (no backup)."""
     from dataclasses import replace
 
-    return replace(pipe, gate=replace(pipe.gate, backup=None, horizon=1.0))
+    return replace(pipe, gate=replace(pipe.gate, backup=None))

@@ -275,17 +275,18 @@ class ProgressMonitorGate:
 class ClearanceShieldGate:
     """Keep a formation's residual only where it leaves the formation's predicted clearance no worse.
 
-    Every call predicts each robot's path twice: from the guidance law's ``u_g`` and from the
-    gated proposal ``u_g + lambda * u_res``. With a ``backup`` law (the loop's guidance, as
-    `no_regret_gate` is built by `formctl.builder.make_gate` for a stateless guidance) the
-    prediction applies the control for one step of ``world.dt`` and then runs the backup law in
-    closed loop for ``horizon`` seconds; without one it holds the control constant for
-    ``horizon`` seconds, in ``substeps`` steps. Every predicted step is the unicycle of Eq. (1)
-    followed by ``projection`` when one is given. A formation's clearance along a prediction is the smallest margin
+    Every call predicts each robot's path from the guidance law's ``u_g`` and from the gated
+    proposal ``u_g + lambda * u_res``, holding the control constant for ``horizon`` seconds (in
+    ``substeps`` steps); with a ``backup`` law (the loop's guidance, as
+    `formctl.builder.make_gate` builds it for a stateless guidance) also applying the control for
+    one step of ``world.dt`` and then running the backup law in closed loop for
+    ``backup_horizon`` seconds. Every predicted step is the unicycle of Eq. (1) followed by
+    ``projection`` when one is given. A formation's clearance along a prediction is the smallest margin
     any of its robots meets on it: ``||p - o_l|| - r_l - d_safe`` to an obstacle, ``||p - p_j|| -
     d_min`` to a robot of another formation (`ProximityFadeGate.margins`), metres. A formation
-    keeps ``lambda`` where its clearance under the proposal is at least ``min(clearance under the
-    guidance, ramp)``; otherwise its robots get ``lambda = 0`` for that step. Once the guidance
+    keeps ``lambda`` where, in every prediction, its clearance under the proposal is at least
+    ``min(clearance under the guidance, ramp)`` (``backup_ramp`` in the backup's prediction);
+    otherwise its robots get ``lambda = 0`` for that step. Once the guidance
     alone has stalled too (see ``floor``), only the margins to other formations' robots count,
     and a clearance of at least ``floor`` is enough.
 
@@ -296,14 +297,20 @@ class ClearanceShieldGate:
     formations without a residual fail, the environment's residuals are all cut; this repeats
     until the selection passes (the empty selection is the guidance alone and always passes).
 
-    Why the backup prediction: a residual judged by a constant-control prediction can lead,
-    step by step, each step no worse than the guidance from where it stands, into a state from
-    which the guidance law itself makes a contact (crossings near walls: 14 contact episodes in
-    1000 against the guidance's 0, ablation (o) in docs/rl.md). Judged as "one step of the
-    proposal, then the guidance", a kept step leaves the guidance's own prediction from the
-    next state at least as clear as it was (that prediction is the tail of the one just
-    checked, in the nominal model), so the clearance that the guidance would keep from the
-    start is not lost (model predictive shielding with the guidance as the backup).
+    Why the backup prediction: a residual judged by the held prediction alone can lead, step by
+    step, each step no worse than the guidance from where it stands, into a state from which
+    the guidance law itself makes a contact (crossings near walls: 14 contact episodes in 1000
+    against the guidance's 0, ablation (o) in docs/rl.md). Judged as "one step of the proposal,
+    then the guidance", a kept step leaves the guidance's own prediction from the next state at
+    least min(as clear as it was, ``backup_ramp``) (that prediction is the tail of the one just
+    checked, in the nominal model, but for its last step), so the residual does not spend the
+    clearance that the guidance would keep (model predictive shielding with the guidance as
+    the backup). The held prediction stays:
+    alone, the backup's 4 s minimum is often a contact the guidance makes later whatever the
+    next step, which hides what the residual does now (rings: TD3 60 contacts per episode
+    against the guidance's 48). ``backup_ramp`` is small because a backup prediction within
+    1 m of a contact is common where formations meet (rings), and holding every such residual
+    step to "no worse" handed the rings back to the guidance law (TD3 50 contacts per episode).
 
     The decision is per formation, not per robot, and the prediction runs the loop's state
     projection, because the projection moves a formation rigidly: a robot whose own residual is
@@ -318,11 +325,11 @@ class ClearanceShieldGate:
     base : Gate
         The gate whose ``lambda`` is kept or zeroed (e.g. the progress monitor over the min rule).
     horizon : float
-        Prediction length, seconds (after the first step, with a ``backup``).
+        Length of the held-control prediction, seconds.
     ramp : float
         Clearance beyond which a formation's residual is never cut, metres.
     substeps : int
-        Euler steps of the prediction without a ``backup``.
+        Euler steps of the held-control prediction.
     projection : Projection or None
         The state projection the loop applies after the plant (`formctl.builder.build_pipeline`
         passes its own); ``None`` predicts each robot on its own.
@@ -336,8 +343,12 @@ class ClearanceShieldGate:
         taken it past (clutter), and the contact-steps of those episodes were most of the
         residual's excess over the guidance alone.
     backup : Guidance or None
-        A stateless guidance law (its ``command`` takes ``None`` for its state) to predict with
-        after the first step; None: hold the control for the whole horizon.
+        A stateless guidance law (its ``command`` takes ``None`` for its state) for the second
+        prediction; None: the held prediction only.
+    backup_horizon : float
+        Length of the backup law's part of the second prediction, seconds.
+    backup_ramp : float
+        Clearance of the backup's prediction beyond which it never cuts, metres.
     isolate : bool
         In an environment where the joint prediction cuts a formation, judge each formation's
         residual with the other formations under the guidance, keep those that leave every
@@ -356,10 +367,13 @@ class ClearanceShieldGate:
     floor: float | None = 0.25
     isolate: bool = False
     backup: Guidance | None = None
+    backup_horizon: float = 4.0
+    backup_ramp: float = 0.1
     name: str = "clearance-shield"
 
     def __post_init__(self) -> None:
-        for key, unit in (("horizon", "time > 0 (s)"), ("ramp", "distance > 0 (m)")):
+        for key, unit in (("horizon", "time > 0 (s)"), ("ramp", "distance > 0 (m)"),
+                          ("backup_horizon", "time > 0 (s)"), ("backup_ramp", "distance > 0 (m)")):
             value = getattr(self, key)
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"gate.{key}: must be a finite {unit}, got {value}")
@@ -381,7 +395,7 @@ class ClearanceShieldGate:
         return self.base.gate(poses, world)
 
     def predicted_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World) -> np.ndarray:
-        """Smallest margin of every robot along its ``horizon``-second prediction, ``(B, N)`` metres.
+        """Smallest margin of every robot along its ``horizon``-second held-control prediction, ``(B, N)`` metres.
 
         Parameters
         ----------
@@ -391,29 +405,57 @@ class ClearanceShieldGate:
             Controls held over the horizon (m/s, rad/s; clipped to the bounds first).
         world : World
         """
-        return np.minimum(*self._predicted_margins(poses, controls, world))
+        return np.minimum(*self._held_margins(poses, controls, world))
 
-    def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
-        """Smallest margins to other formations' robots and to obstacles along the prediction, two ``(B, N)``."""
+    def backup_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World) -> np.ndarray:
+        """Smallest margin of every robot along one step of ``controls`` and ``backup_horizon`` s of the backup, ``(B, N)`` m.
+
+        Raises
+        ------
+        ConfigError
+            Without a ``backup``.
+        """
+        if self.backup is None:
+            raise ConfigError("gate.backup: this shield has no backup law to predict with")
+        return np.minimum(*self._backup_margins(poses, controls, world))
+
+    def _held_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
+        """Smallest margins to other formations' robots and to obstacles, held control, two ``(B, N)``."""
         u = clip_controls(controls, world.v_max, world.omega_max)
+        return self._rollout(poses, world, self.substeps, self.horizon / self.substeps, lambda k, p: u)
+
+    def _backup_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
+        """The same along one step of ``controls`` (``world.dt``) and then the backup law in closed loop."""
+        u = clip_controls(controls, world.v_max, world.omega_max)
+        backup = self.backup
+
+        def control(k: int, p: np.ndarray) -> np.ndarray:
+            return u if k == 0 else clip_controls(backup.command(p, world, None)[0], world.v_max, world.omega_max)
+
+        return self._rollout(poses, world, 1 + max(1, round(self.backup_horizon / world.dt)), world.dt, control)
+
+    def _rollout(self, poses: np.ndarray, world: World, steps: int, h: float,
+                 control: Callable[[int, np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         group = world.formations.group
         same = np.where(group[:, None] == group[None, :], np.inf, 0.0)  # own formation: not counted
         robots = np.full(poses.shape[:2], np.inf)
         obs = np.full(poses.shape[:2], np.inf)
-        if self.backup is None:
-            steps, h = self.substeps, self.horizon / self.substeps
-        else:
-            steps, h = 1 + max(1, round(self.horizon / world.dt)), world.dt
         p = poses
         for k in range(steps):
-            if k and self.backup is not None:
-                u = clip_controls(self.backup.command(p, world, None)[0], world.v_max, world.omega_max)
-            p = unicycle_step(p, u, h)
+            p = unicycle_step(p, control(k, p), h)
             if self.projection is not None:
                 p = self.projection.project(p, world)
             r, o = _smallest_margins(p, world, same)
             robots, obs = np.minimum(robots, r), np.minimum(obs, o)
         return robots, obs
+
+    def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
+        """Held-control margins, then (with a backup) the backup prediction's, side by side: two ``(B, kN)``."""
+        robots, obs = self._held_margins(poses, controls, world)
+        if self.backup is None:
+            return robots, obs
+        r, o = self._backup_margins(poses, controls, world)
+        return np.concatenate([robots, r], axis=-1), np.concatenate([obs, o], axis=-1)
 
     def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
         """``lambda`` per robot, ``(B, N)``: the base gate's, 0 in formations the residual would bring closer to contact.
@@ -433,9 +475,13 @@ class ClearanceShieldGate:
         if self.floor is None or rearmed is None or rearmed.shape != (b, m):
             rearmed = np.zeros((b, m), dtype=bool)
 
+        k = 1 if self.backup is None else 2  # predictions judged: held, and the backup's
+        ramps = np.repeat([self.ramp, self.backup_ramp][:k], m)
+        blocks = np.concatenate([group + j * m for j in range(k)])
+
         def per_formation(margins: np.ndarray) -> np.ndarray:
-            out = np.full((margins.shape[0], m), np.inf)
-            np.minimum.at(out, (slice(None), group), margins)
+            out = np.full((margins.shape[0], k * m), np.inf)
+            np.minimum.at(out, (slice(None), blocks), margins)
             return out
 
         def predict(envs: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -451,13 +497,14 @@ class ClearanceShieldGate:
 
         def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray | None,
                      lenient: np.ndarray | None = None) -> np.ndarray:
-            keep = clear >= np.minimum(alone[envs], self.ramp)
+            keep = clear >= np.minimum(alone[envs], ramps)
             lenient = rearmed[envs] if lenient is None else lenient
             if lenient.any():
                 # The guidance stalled there by itself: against an obstacle that is a local minimum of
                 # its field, which it does not leave, so obstacles stop counting (docs/rl.md).
-                keep |= lenient & ((robots >= np.minimum(alone_robots[envs], self.ramp)) | (robots >= self.floor))
-            return keep
+                keep |= np.tile(lenient, k) & ((robots >= np.minimum(alone_robots[envs], ramps))
+                                               | (robots >= self.floor))
+            return keep.reshape(len(envs), k, m).all(1)  # every prediction must pass
 
         keep = no_worse(every, clear[b:], None if robots is None else robots[b:])
         moved = np.where(np.abs(u_res).max(-1) > 0, lam, 0.0)  # a cut changes only these robots
@@ -529,7 +576,8 @@ class ClearanceShieldGate:
 def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, min_progress: float = 2.0,
                    settle: float = 0.0, rearm: bool = True, proximity: float | None = None, lookahead: float = 1.0,
                    shield: float | None = 1.0, ramp: float = 1.0, floor: float | None = 0.25,
-                   projection: Projection | None = None, backup: Guidance | None = None) -> Gate:
+                   projection: Projection | None = None, backup: Guidance | None = None,
+                   backup_horizon: float = 4.0, backup_ramp: float = 0.1) -> Gate:
     """The safeguard of ``--gate no-regret``: the clearance shield over the re-arming progress monitor over ``base``.
 
     The defaults leave the last metres to the residual: handing them to the guidance law (a goal
@@ -566,11 +614,14 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
         The loop's state projection, for the shield's prediction.
     backup : Guidance or None
         The shield's backup law (`ClearanceShieldGate`; `formctl.builder.make_gate` passes the
-        loop's guidance, with ``shield = 4`` s, when it is stateless).
+        loop's guidance when it is stateless).
+    backup_horizon, backup_ramp : float
+        Seconds of the backup law in the shield's second prediction, and its ramp (m).
     """
     inner: Gate = base if proximity is None else ProximityFadeGate(base, proximity, lookahead)
     if fade is not None:
         inner = GoalFadeGate(inner, fade)
     monitor = ProgressMonitorGate(inner, window, min_progress, settle, rearm=rearm)
     return monitor if shield is None else ClearanceShieldGate(monitor, shield, ramp, projection=projection, floor=floor,
-                                                              backup=backup)
+                                                              backup=backup, backup_horizon=backup_horizon,
+                                                              backup_ramp=backup_ramp)
