@@ -113,6 +113,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FormctlError as exc:
         print(f"formctl: error: {one_line(exc)}", file=sys.stderr)
         return 1
+    except Exception:
+        if interrupted:  # the swallowed interrupt broke the library on its way out (numba's cache:
+            # "no compiled object yet"): an interrupt all the same, not an error
+            print("formctl: interrupted; finished results are saved, run again to resume", file=sys.stderr)
+            return 130
+        raise
     finally:
         if main_thread:
             signal.signal(signal.SIGINT, previous)

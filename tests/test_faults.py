@@ -414,6 +414,30 @@ def test_sigint_during_the_first_compilation_is_quiet(tmp_path, delay):
     assert proc.returncode in (130, -signal.SIGINT) and "Traceback" not in err and len(err.splitlines()) <= 1, err
 
 
+def test_an_error_after_a_swallowed_interrupt_is_reported_as_the_interrupt(tmp_path, monkeypatch, capsys):
+    """Seen in CI: numba swallowed the KeyboardInterrupt inside its compiler, then failed saving its
+    cache ("no compiled object yet"): the run still ends as interrupted, not with a traceback."""
+    import formctl.commands.run as run_command
+
+    def broken_by_the_interrupt(args):
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            pass  # what the library does
+        raise RuntimeError("no compiled object yet for <Library '_obstacle_counts'>")
+
+    monkeypatch.setattr(run_command, "main", broken_by_the_interrupt)
+    assert main(["run", "random", "--out", str(tmp_path / "o")]) == 130
+    assert capsys.readouterr().err.strip() == "formctl: interrupted; finished results are saved, run again to resume"
+
+    def broken(args):
+        raise RuntimeError("a real bug")
+
+    monkeypatch.setattr(run_command, "main", broken)
+    with pytest.raises(RuntimeError, match="a real bug"):  # without an interrupt: not hidden
+        main(["run", "random", "--out", str(tmp_path / "o")])
+
+
 def test_a_run_killed_while_writing_its_first_manifest_can_be_rerun(tmp_path, capsys):
     out = tmp_path / "o"
     out.mkdir()
