@@ -17,7 +17,7 @@ from formctl.errors import ConfigError
 from formctl.kabsch import centroids
 from formctl.world import World
 
-__all__ = ["ResidualGate", "ConstantGate", "compose_residual"]
+__all__ = ["ResidualGate", "ConstantGate", "compose_residual", "reset_base"]
 
 
 @dataclass(frozen=True)
@@ -94,3 +94,10 @@ class ConstantGate:
 def compose_residual(u_guide: np.ndarray, u_res: np.ndarray, lam: np.ndarray) -> np.ndarray:
     """``u = u_guide + lambda * u_res`` (Eq. 6 with the gate of Eq. 9); ``lam`` is ``(B, N)``."""
     return u_guide + lam[..., None] * u_res
+
+
+def reset_base(gate: object) -> None:
+    """Reset ``gate``'s per-run state when it has any (stateless gates have no ``reset``)."""
+    reset = getattr(gate, "reset", None)
+    if reset is not None:
+        reset()
