@@ -13,7 +13,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import formctl.runfolder as runfolder
-from formctl.analysis.family_table import Column, FamilyRow, FamilyTable, cell_text, paired_time_to_goal
+from formctl.analysis.family_table import (
+    Column,
+    FamilyRow,
+    FamilyTable,
+    cell_text,
+    paired_difference,
+    paired_time_to_goal,
+)
 from formctl.analysis.tables import Row
 from formctl.cli import main
 from formctl.errors import ConfigError
@@ -62,7 +69,11 @@ def _check_against_cells(out: Path) -> dict:
         assert "paired_time_to_goal" not in r["cells"]["paper"] and paired["n"] == len(both)
         if both:
             assert (paired["baseline"], paired["other"]) == pytest.approx(tuple(np.mean(both, axis=0)))
+        diff = [b["collisions"] - a["collisions"] for a, b in zip(base, res)]  # same seeds, in order
+        dc = r["cells"]["residual-td3"]["paired_collisions"]
+        assert dc["n"] == len(diff) and dc["mean"] == pytest.approx(np.mean(diff))
     assert "both finish" in (out / "families.md").read_text()
+    assert "minus paper guidance alone over the same seeds" in (out / "families.md").read_text()
     return doc
 
 
@@ -178,3 +189,34 @@ def test_paired_time_compares_the_same_scenarios():
                         [FamilyRow("ring", 6, "nominal", {"g": guid, "r": res}, {})], baseline="g")
     assert "| ring (6) | nominal | 20.0 / 15.0 (2) |" in table.paired_markdown()
     assert FamilyTable(table.columns, table.rows).paired_markdown() == ""  # no baseline: no second table
+
+
+def _contacts(values):
+    return [{"seed": seed, "collisions": c} for seed, c in values]
+
+
+@given(st.dictionaries(st.integers(0, 40), st.integers(0, 600), min_size=2, max_size=30), st.integers(-50, 50))
+def test_paired_collisions_of_a_shifted_column_are_the_shift_with_no_spread(base, shift):
+    a = Row("g", "nominal", {}, _contacts(base.items()))
+    b = Row("r", "nominal", {}, _contacts((k, v + shift) for k, v in reversed(list(base.items()))))  # any order
+    d = paired_difference(a, b)
+    assert d.n == len(base) and d.mean == pytest.approx(shift) and d.std == pytest.approx(0.0, abs=1e-9)
+    assert d.lo == pytest.approx(shift) and d.hi == pytest.approx(shift)
+
+
+def test_paired_collisions_see_a_difference_that_the_cells_spread_hides():
+    # Scenarios from 0 to 900 contacts; the column adds 2 to 4 to each: the unpaired intervals
+    # overlap, the paired one is [1.9, 4.1]-ish and above 0. Seed 9 ran for the baseline only.
+    rng = np.random.default_rng(3)
+    base = {k: float(v) for k, v in enumerate(rng.integers(0, 900, 9))}
+    extra = {k: 2.0 + 2.0 * (k % 2) for k in base}
+    a = Row("g", "nominal", {}, _contacts([*base.items(), (9, 5.0)]))
+    b = Row("r", "nominal", {}, _contacts((k, base[k] + extra[k]) for k in base))
+    d = paired_difference(a, b)
+    assert d.n == 9 and d.mean == pytest.approx(np.mean(list(extra.values())))
+    assert 0.0 < d.lo < d.mean < d.hi < 4.0
+    sa, sb = a.stats()["collisions"], b.stats()["collisions"]
+    assert sa.hi > sb.lo  # the cells' own intervals overlap
+    table = FamilyTable([Column("g", "paper guidance alone", {}), Column("r", "+ r", {})],
+                        [FamilyRow("ring", 6, "nominal", {"g": a, "r": b}, {})], baseline="g")
+    assert f"| ring (6) | nominal | {d.mean:+.2f} [{d.lo:+.2f}, {d.hi:+.2f}] (9) |" in table.paired_markdown()

@@ -20,10 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from formctl.analysis.tables import Row, Stat
+from formctl.analysis.tables import Row, Stat, _stat
 from formctl.io import atomic_write_text
 
-__all__ = ["Column", "FamilyRow", "FamilyTable", "CELL_FIGURES", "cell_text", "PairedTime", "paired_time_to_goal"]
+__all__ = ["Column", "FamilyRow", "FamilyTable", "CELL_FIGURES", "cell_text", "PairedTime", "paired_time_to_goal",
+           "paired_difference"]
 
 #: The figures of a cell, in order (keys of `formctl.analysis.tables.FIGURES`); the last only with a filter.
 CELL_FIGURES = ("success", "time_to_goal", "collisions", "safety_violations")
@@ -152,6 +153,27 @@ def paired_time_to_goal(baseline: Row, other: Row) -> PairedTime:
     return PairedTime(len(both), float(np.mean([a[k] for k in both])), float(np.mean([b[k] for k in both])))
 
 
+def paired_difference(baseline: Row, other: Row, key: str = "collisions") -> Stat:
+    """Per-episode ``other - baseline`` of figure ``key`` over the seeds both cells ran: mean, std, 95 % t interval.
+
+    The episodes of one seed are the same scenario (and, disturbed, the same noise draws), so the
+    difference of each pair removes the scenario-to-scenario spread that dominates the unpaired
+    interval of each cell (rings and clutter: per-episode standard deviations of 30-60 contacts).
+
+    Parameters
+    ----------
+    baseline, other : Row
+        Two cells of one row (episodes carry ``seed`` and ``key``).
+    key : str
+        An episode figure (``collisions``, ``safety_violations``, ``reward``...).
+    """
+    def by_seed(row: Row) -> dict[int, float]:
+        return {int(e["seed"]): float(e[key]) for e in row.episodes if e.get(key) is not None}
+
+    a, b = by_seed(baseline), by_seed(other)
+    return _stat([b[k] - a[k] for k in sorted(a.keys() & b.keys())])
+
+
 @dataclass
 class FamilyTable:
     """The whole table: columns (controllers), rows (family, condition) and the run's settings.
@@ -166,8 +188,9 @@ class FamilyTable:
         Settings recorded in the JSON document (episodes, seed, horizon, pipeline...).
     baseline : str or None
         Key of the column the others are compared with (the guidance law alone): its paired time
-        to goal with each other column (`paired_time_to_goal`) is added to the JSON cells and as a
-        second Markdown table. None: no comparison.
+        to goal with each other column (`paired_time_to_goal`) and the paired difference of the
+        collisions (`paired_difference`) are added to the JSON cells and as the Markdown's second
+        and third tables. None: no comparison.
     """
 
     columns: list[Column]
@@ -188,8 +211,17 @@ class FamilyTable:
             return None
         return paired_time_to_goal(base, cell)
 
+    def paired_collisions(self, row: FamilyRow, key: str) -> Stat | None:
+        """`paired_difference` of the collisions, column ``key`` minus the baseline (None without a baseline or data)."""
+        if self.baseline is None or key == self.baseline:
+            return None
+        base, cell = row.cells[self.baseline], row.cells[key]
+        if base.skipped or cell.skipped:
+            return None
+        return paired_difference(base, cell, "collisions")
+
     def paired_markdown(self) -> str:
-        """Second table: time to goal over the seeds both the baseline and each column finish ("" without a baseline)."""
+        """Time to goal over the seeds both the baseline and each column finish, then the paired collisions ("" without a baseline)."""
         cols = self._compared()
         if not cols:
             return ""
@@ -203,6 +235,20 @@ class FamilyTable:
             for c in cols:
                 p = self.paired(r, c.key)
                 cells.append("-" if p is None or p.n == 0 else f"{p.baseline:.1f} / {p.other:.1f} ({p.n})")
+            lines.append("| " + " | ".join([r.label, r.condition, *cells]) + " |")
+        lines += ["", f"Collisions per episode, the column minus {title} over the same seeds: mean [95 % CI] "
+                  "(episodes); an interval above 0 means more contacts than the baseline.", "",
+                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in self.rows:
+            cells = []
+            for c in cols:
+                d = self.paired_collisions(r, c.key)
+                if d is None or d.n == 0:
+                    cells.append("-")
+                elif d.std == 0:
+                    cells.append(f"{d.mean:+.2f} (all equal) ({d.n})")
+                else:
+                    cells.append(f"{d.mean:+.2f} [{d.lo:+.2f}, {d.hi:+.2f}] ({d.n})")
             lines.append("| " + " | ".join([r.label, r.condition, *cells]) + " |")
         return "\n".join(lines)
 
@@ -261,6 +307,7 @@ class FamilyTable:
                 paired = self.paired(r, c.key)
                 if paired is not None:
                     cells[c.key]["paired_time_to_goal"] = paired.as_dict()
+                    cells[c.key]["paired_collisions"] = self.paired_collisions(r, c.key).as_dict()
             rows.append({"family": r.family, "size": r.size, "condition": r.condition, "cells": cells})
         return {"columns": [{"key": c.key, "title": c.title, "spec": c.spec} for c in self.columns],
                 "rows": rows, "baseline": self.baseline, **self.meta}
