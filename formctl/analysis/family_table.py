@@ -246,7 +246,7 @@ class FamilyTable:
                 if d is None or d.n == 0:
                     cells.append("-")
                 elif d.std == 0:
-                    cells.append(f"{d.mean:+.2f} (all equal) ({d.n})")
+                    cells.append(f"{d.mean:+.2f} on every seed ({d.n})")
                 else:
                     cells.append(f"{d.mean:+.2f} [{d.lo:+.2f}, {d.hi:+.2f}] ({d.n})")
             lines.append("| " + " | ".join([r.label, r.condition, *cells]) + " |")
