@@ -212,7 +212,15 @@ class FamilyTable:
         return paired_time_to_goal(base, cell)
 
     def paired_collisions(self, row: FamilyRow, key: str) -> Stat | None:
-        """`paired_difference` of the collisions, column ``key`` minus the baseline (None without a baseline or data)."""
+        """`paired_difference` of the collisions, column ``key`` minus the baseline (None without a baseline or data).
+
+        Parameters
+        ----------
+        row : FamilyRow
+            One (family, condition) line.
+        key : str
+            A column key other than the baseline's.
+        """
         if self.baseline is None or key == self.baseline:
             return None
         base, cell = row.cells[self.baseline], row.cells[key]
