@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["field_velocity", "separation_velocity", "count_pairs_below", "obstacle_repulsion", "obstacle_counts", "kabsch_contiguous"]
+__all__ = ["field_velocity", "separation_velocity", "count_pairs_below", "obstacle_repulsion", "obstacle_counts", "kabsch_contiguous",
+           "accumulate_smallest_margins"]
 
 
 @njit(cache=True)
@@ -339,3 +340,58 @@ def kabsch_contiguous(
             np.ascontiguousarray(offsets[:, 0]), np.ascontiguousarray(offsets[:, 1]),
             np.asarray(starts, dtype=np.int64), np.asarray(counts, dtype=np.int64), angle, cx, cy, sx, sy)
     return angle, np.stack([cx, cy], axis=-1), np.stack([sx, sy], axis=-1)
+
+
+@njit(cache=True)
+def _min_margins(x, y, group, others, obs, d_min, d_safe, robots, obstacles):  # pragma: no cover - compiled
+    nb, n = x.shape
+    nl = obs.shape[1]
+    for b in range(nb):
+        for i in range(n):
+            if others:
+                m2 = np.inf
+                for j in range(n):
+                    ex = x[b, i] - x[b, j]
+                    ey = y[b, i] - y[b, j]
+                    # own formation: + inf, as the numpy formula does (so a NaN pose spreads alike)
+                    e = ex * ex + ey * ey + (np.inf if group[j] == group[i] else 0.0)
+                    if e < m2 or e != e:  # NaN propagates, as in np.minimum
+                        m2 = e
+                        if e != e:
+                            break
+                r = np.sqrt(m2) - d_min
+                if r < robots[b, i] or r != r:
+                    robots[b, i] = r
+            o = np.inf
+            for m in range(nl):
+                ex = x[b, i] - obs[b, m, 0]
+                ey = y[b, i] - obs[b, m, 1]
+                v = np.sqrt(ex * ex + ey * ey) - obs[b, m, 2] - d_safe
+                if v < o or v != v:
+                    o = v
+                    if v != v:
+                        break
+            if o < obstacles[b, i] or o != o:
+                obstacles[b, i] = o
+
+
+def accumulate_smallest_margins(
+    x: np.ndarray, y: np.ndarray, group: np.ndarray, obstacles: np.ndarray, d_min: float, d_safe: float,
+    robots_min: np.ndarray, obstacles_min: np.ndarray,
+) -> None:
+    """Lower ``robots_min`` and ``obstacles_min`` ``(B, N)`` in place to every robot's margins at positions ``x``, ``y``.
+
+    A robot's margin to other formations' robots is ``min_j ||p_i - p_j|| - d_min`` over the
+    robots ``j`` of another formation (``group[j] != group[i]``; ``inf`` where there is one formation); to obstacles
+    ``min_l ||p_i - o_l|| - r_l - d_safe`` (``inf`` with none), metres. The arithmetic is the
+    numpy formula's, in its order, so the result is bit for bit the same; a NaN propagates as
+    through ``np.minimum``. ``robots_min`` and ``obstacles_min`` must be C-contiguous float64.
+    """
+    if not (robots_min.flags.c_contiguous and obstacles_min.flags.c_contiguous
+            and robots_min.dtype == np.float64 and obstacles_min.dtype == np.float64):
+        raise ValueError("robots_min and obstacles_min must be C-contiguous float64 arrays")
+    group = np.ascontiguousarray(group, dtype=np.int64)
+    others = bool(group.size) and bool((group != group[0]).any())  # any pair of two formations
+    _min_margins(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                 group, others, np.ascontiguousarray(obstacles, dtype=np.float64),
+                 float(d_min), float(d_safe), robots_min, obstacles_min)

@@ -617,3 +617,43 @@ def _held_shield(pipe):
     from dataclasses import replace
 
     return replace(pipe, gate=replace(pipe.gate, backup=None))
+
+
+def _margins_reference(poses, group, obstacles, d_min, d_safe):
+    """The numpy formula of the shield's margins (the compiled kernel must equal it bit for bit)."""
+    x, y = poses[..., 0], poses[..., 1]
+    same = np.where(group[:, None] == group[None, :], np.inf, 0.0)
+    robots = np.full(x.shape, np.inf)
+    if np.isfinite(same).any():
+        d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2 + same
+        robots = np.sqrt(d2.min(-1)) - d_min
+    obs = np.full(x.shape, np.inf)
+    if obstacles.shape[1]:
+        obs = (np.sqrt((x[:, :, None] - obstacles[:, None, :, 0]) ** 2 + (y[:, :, None] - obstacles[:, None, :, 1]) ** 2)
+               - obstacles[:, None, :, 2] - d_safe).min(-1)
+    return robots, obs
+
+
+@given(st.integers(0, 2**31 - 1), st.integers(1, 3), st.integers(1, 9), st.integers(0, 5), st.integers(1, 4))
+def test_compiled_margins_equal_the_numpy_formula_bit_for_bit(seed, batch, n, n_obs, steps):
+    from formctl._kernels import accumulate_smallest_margins
+
+    rng = np.random.default_rng(seed)
+    group = np.sort(rng.integers(0, 3, n))
+    obstacles = np.concatenate([rng.uniform(-5, 5, (batch, n_obs, 2)), rng.uniform(0.1, 1.0, (batch, n_obs, 1))], -1)
+    robots, obs = np.full((batch, n), np.inf), np.full((batch, n), np.inf)
+    ref_r, ref_o = robots.copy(), obs.copy()
+    for _ in range(steps):  # a running minimum over predicted steps, as in the shield's rollout
+        poses = rng.uniform(-5, 5, (batch, n, 3))
+        accumulate_smallest_margins(poses[..., 0], poses[..., 1], group, obstacles, 0.3, 0.25, robots, obs)
+        r, o = _margins_reference(poses, group, obstacles, 0.3, 0.25)
+        ref_r, ref_o = np.minimum(ref_r, r), np.minimum(ref_o, o)
+        np.testing.assert_array_equal(robots, ref_r)
+        np.testing.assert_array_equal(obs, ref_o)
+    poses[0, 0, 0] = np.nan  # a NaN pose propagates as through np.minimum
+    accumulate_smallest_margins(poses[..., 0], poses[..., 1], group, obstacles, 0.3, 0.25, robots, obs)
+    r, o = _margins_reference(poses, group, obstacles, 0.3, 0.25)
+    np.testing.assert_array_equal(robots, np.minimum(ref_r, r))
+    np.testing.assert_array_equal(obs, np.minimum(ref_o, o))
+    with pytest.raises(ValueError, match="C-contiguous float64"):
+        accumulate_smallest_margins(poses[..., 0], poses[..., 1], group, obstacles, 0.3, 0.25, robots.astype(np.float32), obs)

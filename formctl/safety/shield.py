@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formctl._kernels import accumulate_smallest_margins
 from formctl.dynamics import clip_controls, unicycle_step
 from formctl.errors import ConfigError
 from formctl.pipeline import Gate, Guidance, Projection
@@ -20,27 +21,6 @@ from formctl.safety.gate import reset_base
 from formctl.world import World
 
 __all__ = ["ClearanceShieldGate"]
-
-
-def _smallest_margins(poses: np.ndarray, world: World, same: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Every robot's smallest margin to other formations' robots and to obstacles, two ``(B, N)`` arrays, metres.
-
-    Their minimum is the row minimum of `ProximityFadeGate.margins`. ``same`` is ``(N, N)``:
-    ``inf`` for pairs of one formation (not counted), 0 otherwise. The smallest squared distance
-    is taken first, so there is one square root per robot, not per pair.
-    """
-    x, y = poses[..., 0], poses[..., 1]
-    robots = np.full(x.shape, np.inf)
-    if np.isfinite(same).any():
-        d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2 + same
-        robots = np.sqrt(d2.min(-1)) - world.d_min
-    obstacles = np.full(x.shape, np.inf)
-    obs = world.obstacles
-    if obs.shape[1]:
-        obstacles = (np.sqrt((x[:, :, None] - obs[:, None, :, 0]) ** 2 + (y[:, :, None] - obs[:, None, :, 1]) ** 2)
-                     - obs[:, None, :, 2] - world.d_safe).min(-1)
-    return robots, obstacles
-
 
 
 @dataclass
@@ -209,8 +189,11 @@ class ClearanceShieldGate:
 
     def _rollout(self, poses: np.ndarray, world: World, steps: int, h: float,
                  control: Callable[[int, np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Smallest margins to other formations' robots and to obstacles along ``steps`` steps of ``h`` s, two ``(B, N)``.
+
+        Their minimum is the row minimum of `ProximityFadeGate.margins` at every predicted step.
+        """
         group = world.formations.group
-        same = np.where(group[:, None] == group[None, :], np.inf, 0.0)  # own formation: not counted
         robots = np.full(poses.shape[:2], np.inf)
         obs = np.full(poses.shape[:2], np.inf)
         p = poses
@@ -218,8 +201,8 @@ class ClearanceShieldGate:
             p = unicycle_step(p, control(k, p), h)
             if self.projection is not None:
                 p = self.projection.project(p, world)
-            r, o = _smallest_margins(p, world, same)
-            robots, obs = np.minimum(robots, r), np.minimum(obs, o)
+            accumulate_smallest_margins(p[..., 0], p[..., 1], group, world.obstacles, world.d_min, world.d_safe,
+                                        robots, obs)
         return robots, obs
 
     def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
