@@ -202,14 +202,17 @@ class FamilyTable:
     def _compared(self) -> list[Column]:
         return [] if self.baseline is None else [c for c in self.columns if c.key != self.baseline]
 
-    def paired(self, row: FamilyRow, key: str) -> PairedTime | None:
-        """`paired_time_to_goal` of the baseline and column ``key`` in ``row`` (None without a baseline or data)."""
+    def _cells(self, row: FamilyRow, key: str) -> tuple[Row, Row] | None:
+        """The baseline's cell and column ``key``'s in ``row``, or None (no baseline, the baseline itself, a failed cell)."""
         if self.baseline is None or key == self.baseline:
             return None
         base, cell = row.cells[self.baseline], row.cells[key]
-        if base.skipped or cell.skipped:
-            return None
-        return paired_time_to_goal(base, cell)
+        return None if base.skipped or cell.skipped else (base, cell)
+
+    def paired(self, row: FamilyRow, key: str) -> PairedTime | None:
+        """`paired_time_to_goal` of the baseline and column ``key`` in ``row`` (None without a baseline or data)."""
+        pair = self._cells(row, key)
+        return None if pair is None else paired_time_to_goal(*pair)
 
     def paired_collisions(self, row: FamilyRow, key: str) -> Stat | None:
         """`paired_difference` of the collisions, column ``key`` minus the baseline (None without a baseline or data).
@@ -221,12 +224,8 @@ class FamilyTable:
         key : str
             A column key other than the baseline's.
         """
-        if self.baseline is None or key == self.baseline:
-            return None
-        base, cell = row.cells[self.baseline], row.cells[key]
-        if base.skipped or cell.skipped:
-            return None
-        return paired_difference(base, cell, "collisions")
+        pair = self._cells(row, key)
+        return None if pair is None else paired_difference(*pair, "collisions")
 
     def paired_markdown(self) -> str:
         """Time to goal over the seeds both the baseline and each column finish, then the paired collisions ("" without a baseline)."""
@@ -235,29 +234,28 @@ class FamilyTable:
             return ""
         title = next(c.title for c in self.columns if c.key == self.baseline)
         head = ["family", "condition"] + [c.title for c in cols]
-        lines = [f"Time to goal over the episodes that {title} and the column both finish (same seeds): "
-                 "baseline s / column s (episodes).", "",
-                 "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for r in self.rows:
-            cells = []
-            for c in cols:
-                p = self.paired(r, c.key)
-                cells.append("-" if p is None or p.n == 0 else f"{p.baseline:.1f} / {p.other:.1f} ({p.n})")
-            lines.append("| " + " | ".join([r.label, r.condition, *cells]) + " |")
-        lines += ["", f"Collisions per episode, the column minus {title} over the same seeds: mean [95 % CI] "
-                  "(episodes); an interval above 0 means more contacts than the baseline.", "",
-                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for r in self.rows:
-            cells = []
-            for c in cols:
-                d = self.paired_collisions(r, c.key)
-                if d is None or d.n == 0:
-                    cells.append("-")
-                elif d.std == 0:
-                    cells.append(f"{d.mean:+.2f} on every seed ({d.n})")
-                else:
-                    cells.append(f"{d.mean:+.2f} [{d.lo:+.2f}, {d.hi:+.2f}] ({d.n})")
-            lines.append("| " + " | ".join([r.label, r.condition, *cells]) + " |")
+
+        def ttg(r: FamilyRow, key: str) -> str:
+            p = self.paired(r, key)
+            return "-" if p is None or p.n == 0 else f"{p.baseline:.1f} / {p.other:.1f} ({p.n})"
+
+        def contacts(r: FamilyRow, key: str) -> str:
+            d = self.paired_collisions(r, key)
+            if d is None or d.n == 0:
+                return "-"
+            if d.std == 0:
+                return f"{d.mean:+.2f} on every seed ({d.n})"
+            return f"{d.mean:+.2f} [{d.lo:+.2f}, {d.hi:+.2f}] ({d.n})"
+
+        lines: list[str] = []
+        for caption, text in (
+            (f"Time to goal over the episodes that {title} and the column both finish (same seeds): "
+             "baseline s / column s (episodes).", ttg),
+            (f"Collisions per episode, the column minus {title} over the same seeds: mean [95 % CI] "
+             "(episodes); an interval above 0 means more contacts than the baseline.", contacts),
+        ):
+            lines += ([""] if lines else []) + [caption, "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            lines += ["| " + " | ".join([r.label, r.condition, *(text(r, c.key) for c in cols)]) + " |" for r in self.rows]
         return "\n".join(lines)
 
     def figures(self) -> tuple[str, ...]:
