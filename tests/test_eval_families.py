@@ -17,6 +17,7 @@ from formctl.analysis.family_table import (
     Column,
     FamilyRow,
     FamilyTable,
+    RegretCheck,
     cell_text,
     paired_difference,
     paired_time_to_goal,
@@ -74,6 +75,11 @@ def _check_against_cells(out: Path) -> dict:
         assert dc["n"] == len(diff) and dc["mean"] == pytest.approx(np.mean(diff))
     assert "both finish" in (out / "families.md").read_text()
     assert "minus paper guidance alone over the same seeds" in (out / "families.md").read_text()
+    checks = doc["regret_checks"]["residual-td3"]
+    assert "paper" not in doc["regret_checks"] and checks["success"]["rows"] == len(doc["rows"])
+    assert checks["contacts (mean)"]["ok"] == sum(
+        r["cells"]["residual-td3"]["stats"]["collisions"]["mean"] <= r["cells"]["paper"]["stats"]["collisions"]["mean"]
+        for r in doc["rows"])
     return doc
 
 
@@ -220,3 +226,56 @@ def test_paired_collisions_see_a_difference_that_the_cells_spread_hides():
     table = FamilyTable([Column("g", "paper guidance alone", {}), Column("r", "+ r", {})],
                         [FamilyRow("ring", 6, "nominal", {"g": a, "r": b}, {})], baseline="g")
     assert f"| ring (6) | nominal | {d.mean:+.2f} [{d.lo:+.2f}, {d.hi:+.2f}] (9) |" in table.paired_markdown()
+
+
+def _cell(outcomes):
+    """Episodes from ``(seed, time to goal or None, collisions, violations)``."""
+    return [{"seed": s, "success": t is not None, "time_to_goal": t, "steps": 100, "collisions": c, "safety_violations": v}
+            for s, t, c, v in outcomes]
+
+
+def _table(base, other, with_violations=False):
+    rows = [FamilyRow(f, 3, "nominal", {"g": Row("g", "nominal", {}, _cell(b)), "r": Row("r", "nominal", {}, _cell(o))}, {})
+            for f, (b, o) in zip(("gap", "ring", "swap", "clutter"), zip(base, other))]
+    return FamilyTable([Column("g", "paper guidance alone", {}), Column("r", "+ r", {})], rows,
+                       with_violations=with_violations, baseline="g")
+
+
+@given(st.lists(st.lists(st.tuples(st.one_of(st.none(), st.floats(1.0, 60.0)), st.integers(0, 50)),
+                         min_size=2, max_size=8), min_size=1, max_size=4))
+def test_a_column_equal_to_the_baseline_meets_every_no_regret_criterion_but_faster(rows):
+    base = [[(s, t, c, 0) for s, (t, c) in enumerate(r)] for r in rows]
+    checks = _table(base, base, with_violations=True).regret_checks()["r"]
+    n = len(rows)
+    for k in ("success", "contacts (mean)", "contacts (paired)", "no contact, no violation"):
+        assert (checks[k].rows, checks[k].ok) == (n, n if k != "no contact, no violation" else
+                                                    sum(all(c == 0 for _, c in r) for r in rows)), k
+    finished = sum(any(t is not None for t, _ in r) for r in rows)
+    assert (checks["faster"].ok, checks["faster"].rows) == (0, finished)  # equal is not faster
+
+
+def test_no_regret_criteria_on_known_cells():
+    ep = lambda n, t, c: [(s, t, c, 0) for s in range(n)]  # noqa: E731
+    base = [ep(50, 20.0, 4) + ep(50, None, 4),  # gap: 50 % success
+            ep(100, 30.0, 10),  # ring: 100 %
+            ep(100, 30.0, 0),
+            ep(100, 30.0, 5)]
+    other = [ep(48, 15.0, 4) + ep(52, None, 4),  # 48 %: 2 points down is allowed; faster
+             ep(99, 25.0, 10) + [(99, None, 10, 0)],  # 99 % where the guidance has 100: fails
+             ep(100, 30.0, 0),  # same time: not faster
+             [(s, 30.0, 5 + s % 3, 0) for s in range(100)]]  # 1 more contact on average, on most seeds
+    t = _table(base, other)
+    c = t.regret_checks()["r"]
+    assert c["success"] == RegretCheck(3, 4, ("ring (3) nominal",))
+    assert c["faster"] == RegretCheck(2, 4, ("swap (3) nominal", "clutter (3) nominal"))
+    assert c["contacts (mean)"] == RegretCheck(3, 4, ("clutter (3) nominal",))
+    assert c["contacts (paired)"] == RegretCheck(3, 4, ("clutter (3) nominal",))
+    assert "no contact, no violation" not in c  # no filter
+    assert "| success | 3 / 4 (ring (3) nominal) |" in t.regret_markdown()
+    assert t.regret_checks(success_tolerance=0.0)["r"]["success"].ok == 2  # 48 % now fails too
+    filtered = _table(base, other, with_violations=True)  # only swap has neither contacts nor violations
+    assert filtered.regret_checks()["r"]["no contact, no violation"] == RegretCheck(
+        1, 4, ("gap (3) nominal", "ring (3) nominal", "clutter (3) nominal"))
+    one_violation = other[:2] + [ep(99, 30.0, 0) + [(99, 30.0, 0, 1)]] + other[3:]
+    assert _table(base, one_violation, with_violations=True).regret_checks()["r"]["no contact, no violation"].ok == 0
+    assert FamilyTable(t.columns, t.rows).regret_markdown() == ""  # no baseline: no checks

@@ -24,7 +24,7 @@ from formctl.analysis.tables import Row, Stat, _stat
 from formctl.io import atomic_write_text
 
 __all__ = ["Column", "FamilyRow", "FamilyTable", "CELL_FIGURES", "cell_text", "PairedTime", "paired_time_to_goal",
-           "paired_difference"]
+           "paired_difference", "REGRET_CHECKS", "RegretCheck"]
 
 #: The figures of a cell, in order (keys of `formctl.analysis.tables.FIGURES`); the last only with a filter.
 CELL_FIGURES = ("success", "time_to_goal", "collisions", "safety_violations")
@@ -174,6 +174,35 @@ def paired_difference(baseline: Row, other: Row, key: str = "collisions") -> Sta
     return _stat([b[k] - a[k] for k in sorted(a.keys() & b.keys())])
 
 
+#: The criteria of `FamilyTable.regret_checks`, in order.
+REGRET_CHECKS = ("success", "faster", "contacts (mean)", "contacts (paired)", "no contact, no violation")
+
+
+@dataclass(frozen=True)
+class RegretCheck:
+    """One criterion of `FamilyTable.regret_checks` for one column.
+
+    Attributes
+    ----------
+    ok, rows : int
+        Rows that meet it, rows compared.
+    failing : tuple of str
+        ``family (size) condition`` of the rows that do not.
+    """
+
+    ok: int
+    rows: int
+    failing: tuple[str, ...] = ()
+
+    def text(self) -> str:
+        """``ok / rows``, then the failing rows in parentheses."""
+        return f"{self.ok} / {self.rows}" + (f" ({', '.join(self.failing)})" if self.failing else "")
+
+    def as_dict(self) -> dict[str, Any]:
+        """``{"ok", "rows", "failing"}``."""
+        return {"ok": self.ok, "rows": self.rows, "failing": list(self.failing)}
+
+
 @dataclass
 class FamilyTable:
     """The whole table: columns (controllers), rows (family, condition) and the run's settings.
@@ -258,6 +287,74 @@ class FamilyTable:
             lines += ["| " + " | ".join([r.label, r.condition, *(text(r, c.key) for c in cols)]) + " |" for r in self.rows]
         return "\n".join(lines)
 
+    def regret_checks(self, success_tolerance: float = 0.02) -> dict[str, dict[str, RegretCheck]]:
+        """How often each compared column is no worse than the baseline, per criterion ({} without a baseline).
+
+        The criteria, each over the rows where both cells ran:
+
+        - ``success``: the column's success rate is at least the baseline's minus
+          ``success_tolerance`` (a fraction), and 1 where the baseline's is 1;
+        - ``faster``: over the seeds both finish, the column's mean time to goal is lower (rows
+          without a common success are not counted);
+        - ``contacts (mean)``: the column's collisions per episode are at most the baseline's;
+        - ``contacts (paired)``: the per-seed difference of the collisions is not measured above
+          0 (its 95 % interval reaches 0 or below, `paired_collisions`);
+        - with a filter, ``no contact, no violation``: every episode of the column has 0 of both.
+
+        Parameters
+        ----------
+        success_tolerance : float
+            Success points (as a fraction, 0.02 = 2 points) the column may lose to the baseline.
+        """
+        out: dict[str, dict[str, RegretCheck]] = {}
+        for c in self._compared():
+            tests: dict[str, list[tuple[str, bool]]] = {k: [] for k in REGRET_CHECKS}
+            for r in self.rows:
+                pair = self._cells(r, c.key)
+                if pair is None or not pair[0].episodes or not pair[1].episodes:
+                    continue
+                label = f"{r.label} {r.condition}"
+                base, cell = (x.stats() for x in pair)
+                b, o = base["success"].mean, cell["success"].mean
+                tests["success"].append((label, o >= b - success_tolerance - 1e-12 and (b < 1.0 or o == 1.0)))
+                t = self.paired(r, c.key)
+                if t is not None and t.n:
+                    tests["faster"].append((label, t.other < t.baseline))
+                tests["contacts (mean)"].append((label, cell["collisions"].mean <= base["collisions"].mean))
+                d = self.paired_collisions(r, c.key)
+                tests["contacts (paired)"].append((label, d is not None and not (d.lo > 0)))
+                if self.with_violations:
+                    clean = all(e.get("collisions", 0) == 0 and e.get("safety_violations", 0) == 0
+                                for e in pair[1].episodes)
+                    tests["no contact, no violation"].append((label, clean))
+            out[c.key] = {k: RegretCheck(sum(ok for _, ok in v), len(v), tuple(lab for lab, ok in v if not ok))
+                          for k, v in tests.items() if v or k != "no contact, no violation"}
+        return out
+
+    def regret_markdown(self, success_tolerance: float = 0.02) -> str:
+        """`regret_checks` as a Markdown table: rows meeting each criterion / rows, and which fail ("" without a baseline).
+
+        Parameters
+        ----------
+        success_tolerance : float
+            As in `regret_checks` (a fraction).
+        """
+        checks = self.regret_checks(success_tolerance)
+        if not checks:
+            return ""
+        cols = self._compared()
+        title = next(c.title for c in self.columns if c.key == self.baseline)
+        lines = [f"No worse than {title}: rows that meet each criterion / rows compared (the rows that do not). "
+                 f"success: at least the baseline's minus {100 * success_tolerance:g} points, and 100 % where "
+                 "it is; faster: over the seeds both finish; contacts (paired): the per-seed difference not "
+                 "measured above 0.", "",
+                 "| criterion | " + " | ".join(c.title for c in cols) + " |", "|---|" + "---|" * len(cols)]
+        for k in REGRET_CHECKS:
+            if not any(k in checks[c.key] for c in cols):
+                continue
+            lines.append(f"| {k} | " + " | ".join(checks[c.key][k].text() for c in cols) + " |")
+        return "\n".join(lines)
+
     def figures(self) -> tuple[str, ...]:
         """The figures of every cell: `CELL_FIGURES`, without the violations when no filter is on."""
         return CELL_FIGURES if self.with_violations else CELL_FIGURES[:-1]
@@ -315,8 +412,9 @@ class FamilyTable:
                     cells[c.key]["paired_time_to_goal"] = paired.as_dict()
                     cells[c.key]["paired_collisions"] = self.paired_collisions(r, c.key).as_dict()
             rows.append({"family": r.family, "size": r.size, "condition": r.condition, "cells": cells})
+        checks = {k: {name: c.as_dict() for name, c in v.items()} for k, v in self.regret_checks().items()}
         return {"columns": [{"key": c.key, "title": c.title, "spec": c.spec} for c in self.columns],
-                "rows": rows, "baseline": self.baseline, **self.meta}
+                "rows": rows, "baseline": self.baseline, "regret_checks": checks, **self.meta}
 
     def write(self, out: str | Path, stem: str = "families") -> list[Path]:
         """Write ``<stem>.csv``, ``<stem>.json`` and ``<stem>.md`` into ``out``; returns their paths.
@@ -333,7 +431,7 @@ class FamilyTable:
         paths = [out / f"{stem}.csv", out / f"{stem}.json", out / f"{stem}.md"]
         atomic_write_text(paths[0], self.csv())
         atomic_write_text(paths[1], json.dumps(self.as_json(), indent=2) + "\n")
-        paired = self.paired_markdown()
-        atomic_write_text(paths[2], self.markdown() + "\n" + (f"\n{paired}\n" if paired else ""))
+        extra = "".join(f"\n{part}\n" for part in (self.paired_markdown(), self.regret_markdown()) if part)
+        atomic_write_text(paths[2], self.markdown() + "\n" + extra)
         return paths
 

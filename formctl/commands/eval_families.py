@@ -189,6 +189,7 @@ def main(args: argparse.Namespace) -> int:
     print(table.markdown())
     if table.baseline is not None:
         print("\n" + table.paired_markdown())
+        print("\n" + table.regret_markdown())
     out = Path(args.out)
     print(f"wrote {out / 'families.md'}, families.csv and families.json ({len(results)} cells, "
           f"{table.meta['reused']} reused)")
