@@ -101,10 +101,11 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
     (a safety filter follows the gate) ``no-regret`` has no shield: the filter keeps the
     clearance itself, and a shield that predicts without it cuts residuals that the filter
     would make safe (docs/rl.md); ``shield`` (the clearance shield over the min rule alone, which
-    keeps no state and so can be trained under) is then the min rule. A stateless ``guidance``
-    (one whose class sets ``stateless = True``, like the paper law) becomes the shield's backup:
-    besides holding each candidate control for 1 s, it predicts one step of it and then 4 s of
-    that law in closed loop (`formctl.safety.safeguard.ClearanceShieldGate`).
+    keeps no state and so can be trained under) is then the min rule. A ``guidance`` whose class
+    sets ``stateless = True`` (the paper law) or ``pure_command = True`` (the virtual structure:
+    its state can be copied and rolled out) becomes the shield's backup: besides holding each
+    candidate control for 1 s, it predicts one step of it and then 4 s of that law in closed loop
+    (`formctl.safety.safeguard.ClearanceShieldGate`).
     """
     from formctl.safety.gate import ConstantGate, ResidualGate
     from formctl.safety.safeguard import ClearanceShieldGate, GoalFadeGate, ProximityFadeGate, no_regret_gate
@@ -116,7 +117,7 @@ def make_gate(name: str, scale: float = 2.5, lambda_min: float = 0.2, projection
         return GoalFadeGate(base)
     if name == "fade":
         return ProximityFadeGate(base, 1.0)
-    backup = guidance if getattr(guidance, "stateless", False) else None
+    backup = guidance if getattr(guidance, "stateless", False) or getattr(guidance, "pure_command", False) else None
     if name == "shield":  # stateless, so training environments take it (no-regret's monitor is not)
         return base if filtered else ClearanceShieldGate(base, projection=projection, backup=backup,
                                                          backup_horizon=BACKUP_HORIZON)

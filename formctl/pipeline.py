@@ -13,7 +13,7 @@ other. All arrays are batched: poses ``(B, N, 3)``, controls ``(B, N, 2)``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -35,6 +35,7 @@ __all__ = [
     "StageRecord",
     "StepResult",
     "Pipeline",
+    "take_guidance_state",
 ]
 
 
@@ -55,6 +56,41 @@ class Guidance(Protocol):
     def command(self, poses: np.ndarray, world: World, state: Any) -> tuple[np.ndarray, Any]:
         """Proposed controls ``(B, N, 2)`` (m/s, rad/s) and the next state."""
         ...
+
+
+def take_guidance_state(state: Any, envs: np.ndarray, batch: int) -> Any:
+    """The guidance state of environments ``envs`` out of ``batch``: every array field indexed by ``envs``.
+
+    For laws whose state is ``None`` or a dataclass whose array fields all have the batch as their
+    first axis (`formctl.guidance.VirtualStructureGuidance`); other fields are kept as they are.
+    Used by the clearance shield to roll a stateful guidance law out from a copy of its state.
+
+    Parameters
+    ----------
+    state : None or dataclass
+        The state `Guidance.command` returned.
+    envs : ndarray of int
+        Environment indices (repeats allowed).
+    batch : int
+        Number of environments the state holds.
+
+    Raises
+    ------
+    ValueError
+        If ``state`` is neither, or an array field does not have ``batch`` rows.
+    """
+    if state is None:
+        return None
+    if not is_dataclass(state) or isinstance(state, type):
+        raise ValueError(f"guidance state {type(state).__name__}: not a dataclass of per-environment arrays")
+    out = {}
+    for f in fields(state):
+        value = getattr(state, f.name)
+        if isinstance(value, np.ndarray):
+            if value.ndim == 0 or value.shape[0] != batch:
+                raise ValueError(f"guidance state field {f.name!r}: shape {value.shape}, expected {batch} environments first")
+            out[f.name] = value[envs]
+    return replace(state, **out)
 
 
 @runtime_checkable
@@ -85,7 +121,9 @@ class ActionGate(Protocol):
     """A gate that also sees the controls: ``lambda`` from the guidance's ``u_guide`` and the residual.
 
     `Pipeline.control` calls ``gate_actions`` instead of ``gate`` on a gate that has it (e.g.
-    `formctl.safety.safeguard.ClearanceShieldGate`, which predicts where both would lead).
+    `formctl.safety.safeguard.ClearanceShieldGate`, which predicts where both would lead). A gate
+    whose ``takes_guidance_state`` is true is also handed the guidance's next state, as
+    ``guidance_state=`` (the shield rolls a stateful guidance law out from it).
     """
 
     def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
@@ -345,7 +383,10 @@ class Pipeline:
             if self.gate is None:
                 lam = np.ones(poses.shape[:2])
             elif isinstance(self.gate, ActionGate):
-                lam = self.gate.gate_actions(poses, world, u_g, u_res)
+                if getattr(self.gate, "takes_guidance_state", False):
+                    lam = self.gate.gate_actions(poses, world, u_g, u_res, guidance_state=state)
+                else:
+                    lam = self.gate.gate_actions(poses, world, u_g, u_res)
             else:
                 lam = self.gate.gate(poses, world)
             u = u_g + lam[..., None] * u_res

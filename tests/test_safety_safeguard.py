@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from formctl.builder import PipelineSpec, build_pipeline, make_gate
@@ -456,16 +456,104 @@ def test_backup_shield_judges_where_the_guidance_goes_from_the_next_state():
     assert np.all(lam[0, group == 0] == 0.0) and np.all(lam[0, group != 0] == 1.0)
 
 
-def test_make_gate_gives_the_shield_a_stateless_guidance_as_backup():
+class _KeepsState:
+    """A guidance law with state that says nothing about how it treats it: no backup."""
+
+    name = "keeps-state"
+
+    def reset(self, world, poses):
+        return {"calls": 0}
+
+    def command(self, poses, world, state):
+        state["calls"] += 1  # changes its state in place: the shield must not roll it out
+        return np.zeros(poses.shape[:2] + (2,)), state
+
+
+def test_make_gate_gives_the_shield_a_stateless_or_pure_guidance_as_backup():
     from formctl.builder import BACKUP_HORIZON
 
     paper = build_pipeline(PipelineSpec(controller="zero", gate="no-regret"))
     assert paper.gate.backup is paper.guidance and paper.gate.backup_horizon == BACKUP_HORIZON
-    assert paper.gate.horizon == 1.0
+    assert paper.gate.horizon == 1.0 and not paper.gate.takes_guidance_state
     virtual = build_pipeline(PipelineSpec(controller="zero", gate="no-regret", guidance="virtual"))
-    assert virtual.gate.backup is None and virtual.gate.horizon == 1.0
+    assert virtual.gate.backup is virtual.guidance and virtual.gate.horizon == 1.0
+    assert virtual.gate.takes_guidance_state
     shield = build_pipeline(PipelineSpec(controller="zero", gate="shield"))
     assert shield.gate.backup is shield.guidance
+    assert make_gate("no-regret", guidance=_KeepsState()).backup is None
+
+
+def _virtual_world_and_state():
+    from formctl.guidance.virtual_structure import VirtualStructureGuidance
+
+    world = build_world(random_scenario(np.random.default_rng(5)))
+    law = VirtualStructureGuidance()
+    state = law.reset(world, world.start)
+    for _ in range(3):  # a state that has moved on from the reset
+        u, state = law.command(world.start, world, state)
+    return world, law, state
+
+
+def test_stateful_backup_is_rolled_out_from_a_copy_of_the_guidance_state():
+    # The backup prediction with the virtual structure equals the loop written out by hand
+    # (one step of the control, then the law from the given state), and leaves that state alone.
+    import copy
+
+    from formctl.dynamics import clip_controls, unicycle_step
+    from formctl.kabsch import KabschProjection
+
+    world, law, state = _virtual_world_and_state()
+    before = copy.deepcopy(state)
+    proj = KabschProjection()
+    shield = ClearanceShieldGate(ConstantGate(1.0), backup=law, backup_horizon=1.0, projection=proj)
+    u = np.random.default_rng(0).uniform(-0.5, 0.5, world.start.shape[:2] + (2,))
+    got = shield.backup_clearance(world.start, u, world, state)
+    p, s, robots, obs = world.start, state, np.inf, np.inf
+    for k in range(1 + round(1.0 / world.dt)):
+        if k:
+            c, s = law.command(p, world, s)
+        p = proj.project(unicycle_step(p, clip_controls(u if k == 0 else c, world.v_max, world.omega_max), world.dt), world)
+        r, o = _margins_reference(p, world.formations.group, world.obstacles, world.d_min, world.d_safe)
+        robots, obs = np.minimum(robots, r), np.minimum(obs, o)
+    np.testing.assert_allclose(got, np.minimum(robots, obs), rtol=0, atol=1e-12)
+    for f in ("paths", "arclength", "progress", "orientation", "body_velocity", "best_remaining", "stall", "hold"):
+        np.testing.assert_array_equal(getattr(state, f), getattr(before, f), err_msg=f)
+    with pytest.raises(ConfigError, match="keeps state"):
+        shield.backup_clearance(world.start, u, world)
+
+
+def test_pipeline_hands_a_stateful_backup_shield_the_guidance_state(monkeypatch):
+    pipe = build_pipeline(PipelineSpec(controller="residual-td3", gate="no-regret", guidance="virtual"))
+    world = build_world(random_scenario(np.random.default_rng(8)))
+    state = pipe.reset(world, world.start)
+    seen = []
+    inner = type(pipe.gate).gate_actions
+
+    def spy(self, poses, world, u_guide, u_res, guidance_state=None):
+        seen.append(guidance_state)
+        return inner(self, poses, world, u_guide, u_res, guidance_state=guidance_state)
+
+    monkeypatch.setattr(type(pipe.gate), "gate_actions", spy)
+    res = pipe.step(world.start, world, state)
+    _, expected = pipe.guidance.command(world.start, world, pipe.guidance.reset(world, world.start))
+    assert len(seen) == 1 and seen[0] is res.guidance_state  # the next state, the one the loop keeps
+    np.testing.assert_array_equal(seen[0].progress, expected.progress)
+
+
+def test_take_guidance_state_slices_every_per_environment_array():
+    from formctl.pipeline import take_guidance_state
+
+    world, law, state = _virtual_world_and_state()
+    both = build_world([random_scenario(np.random.default_rng(5))] * 3)
+    state3 = law.reset(both, both.start)
+    taken = take_guidance_state(state3, np.array([2, 0, 0]), 3)
+    assert taken.paths.shape[0] == 3 and taken.progress.shape == (3, both.formations.n_formations)
+    np.testing.assert_array_equal(taken.paths[1], state3.paths[0])
+    assert take_guidance_state(None, np.array([0]), 1) is None
+    with pytest.raises(ValueError, match="'paths'.*expected 2 environments"):
+        take_guidance_state(state, np.array([0]), 2)  # the state holds one environment, not two
+    with pytest.raises(ValueError, match="not a dataclass"):
+        take_guidance_state({"calls": 0}, np.array([0]), 1)
 
 
 def test_pipeline_hands_the_shield_the_controls():
@@ -492,7 +580,7 @@ def test_pipeline_hands_the_shield_the_controls():
 @pytest.mark.parametrize("kwargs,field", [(dict(horizon=0.0), "horizon"), (dict(horizon=np.inf), "horizon"),
                                           (dict(ramp=-1.0), "ramp"), (dict(ramp=np.nan), "ramp"),
                                           (dict(substeps=0), "substeps"), (dict(substeps=2.0), "substeps"),
-                                          (dict(floor=np.nan), "floor"), (dict(isolate=1), "isolate"),
+                                          (dict(floor=np.nan), "floor"), (dict(isolate=1), "isolate"), (dict(hold=np.inf), "hold"),
                                           (dict(backup="paper"), "backup"), (dict(backup_horizon=0.0), "backup_horizon"),
                                           (dict(backup_ramp=-0.1), "backup_ramp")])
 def test_bad_shield_parameters_are_refused(kwargs, field):
@@ -546,25 +634,35 @@ def test_shield_lets_a_rearmed_formation_close_in_on_another_down_to_the_floor()
     rearmed = _Rearmed(world.formations.n_formations)
     assert ClearanceShieldGate(rearmed).floor == 0.25
     assert not kept(ClearanceShieldGate(ConstantGate(1.0)), 0.04)  # not re-armed: no closing in
-    assert kept(ClearanceShieldGate(rearmed), 0.04)  # 0.26 m >= 0.25 m
-    assert not kept(ClearanceShieldGate(rearmed), 0.2)  # 0.10 m < 0.25 m
-    assert kept(ClearanceShieldGate(rearmed, floor=0.05), 0.2)
-    assert not kept(ClearanceShieldGate(rearmed, floor=None), 0.04)
-    assert kept(ClearanceShieldGate(rearmed), -0.2)  # away from it: kept as for any formation
+    # hold=None: the re-armed rule wherever the formation stalled
+    assert kept(ClearanceShieldGate(rearmed, hold=None), 0.04)  # 0.26 m >= 0.25 m
+    assert not kept(ClearanceShieldGate(rearmed, hold=None), 0.2)  # 0.10 m < 0.25 m
+    assert kept(ClearanceShieldGate(rearmed, hold=None, floor=0.05), 0.2)
+    assert not kept(ClearanceShieldGate(rearmed, hold=None, floor=None), 0.04)
+    assert kept(ClearanceShieldGate(rearmed, hold=None), -0.2)  # away from it: kept as for any formation
+    # the default (hold=0): there is no obstacle, so the formation stalled in the open and is
+    # shielded like any other
+    assert ClearanceShieldGate(rearmed).hold == 0.0
+    assert not kept(ClearanceShieldGate(rearmed), 0.04)
+    assert kept(ClearanceShieldGate(rearmed), -0.2)
 
 
-@given(st.floats(0.0, 1.0), st.floats(0.01, 0.6))
-def test_shield_does_not_count_obstacles_for_a_rearmed_formation(gap, v):
+@given(st.floats(-0.25, 1.0), st.floats(0.01, 0.6), st.one_of(st.none(), st.floats(-0.2, 0.5)))
+def test_shield_does_not_count_obstacles_for_a_formation_rearmed_against_one(gap, v, hold):
     # Robot 0 drives at an obstacle (gap m beyond its margin, v m/s) while the guidance stands
-    # still: a re-armed formation keeps its residual whatever the obstacle clearance becomes,
-    # any other is cut as soon as the residual closes in on it within the ramp.
+    # still there: a re-armed formation keeps its residual whatever the obstacle clearance becomes
+    # if the guidance holds it within `hold` of the margin (None: anywhere); any other formation,
+    # and one re-armed in the open, is cut as soon as the residual closes in within the ramp.
+    assume(hold is None or abs(gap - hold) > 1e-9)
     world, poses = _lone_robot_at_obstacle(gap)
     group = world.formations.group
     u_g = np.zeros((1, world.n_robots, 2))
     u_res = np.zeros_like(u_g)
     u_res[0, 0, 0] = v
-    rearmed = ClearanceShieldGate(_Rearmed(world.formations.n_formations)).gate_actions(poses, world, u_g, u_res)
-    assert np.all(rearmed == 1.0)
+    shield = ClearanceShieldGate(_Rearmed(world.formations.n_formations), hold=hold)
+    rearmed = shield.gate_actions(poses, world, u_g, u_res)
+    assert np.all(rearmed[0, group != 0] == 1.0)
+    np.testing.assert_array_equal(rearmed[0, group == 0], 1.0 if hold is None or gap < hold else 0.0)
     plain = ClearanceShieldGate(ConstantGate(1.0)).gate_actions(poses, world, u_g, u_res)
     assert np.all(plain[0, group == 0] == 0.0)
     # floor=None: re-armed formations are shielded like the others

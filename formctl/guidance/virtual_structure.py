@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -378,6 +379,9 @@ class VirtualStructureGuidance:
 
     gains: VirtualStructureGains = VirtualStructureGains()
     name: str = "virtual"
+    #: ``command`` returns a new state and never changes the one it is given (whose array fields
+    #: all have the batch first): the clearance shield may roll the law out as its backup.
+    pure_command: ClassVar[bool] = True
 
     def track_gain(self, world: World) -> float:
         """Slot-tracking gain in use, 1/s (the LQR design unless set in the gains)."""

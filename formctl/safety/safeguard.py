@@ -249,7 +249,7 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
                    settle: float = 0.0, rearm: bool = True, proximity: float | None = None, lookahead: float = 1.0,
                    shield: float | None = 1.0, ramp: float = 1.0, floor: float | None = 0.25,
                    projection: Projection | None = None, backup: Guidance | None = None,
-                   backup_horizon: float = 4.0, backup_ramp: float = 0.1) -> Gate:
+                   backup_horizon: float = 4.0, backup_ramp: float = 0.1, hold: float | None = 0.0) -> Gate:
     """The safeguard of ``--gate no-regret``: the clearance shield over the re-arming progress monitor over ``base``.
 
     The defaults leave the last metres to the residual: handing them to the guidance law (a goal
@@ -289,6 +289,9 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
         loop's guidance when it is stateless).
     backup_horizon, backup_ramp : float
         Seconds of the backup law in the shield's second prediction, and its ramp (m).
+    hold : float or None
+        `ClearanceShieldGate` ``hold``: the obstacle margin (m) within which the guidance must hold
+        a re-armed formation for the re-armed rule to apply (None: wherever it stalled).
     """
     inner: Gate = base if proximity is None else ProximityFadeGate(base, proximity, lookahead)
     if fade is not None:
@@ -296,4 +299,4 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
     monitor = ProgressMonitorGate(inner, window, min_progress, settle, rearm=rearm)
     return monitor if shield is None else ClearanceShieldGate(monitor, shield, ramp, projection=projection, floor=floor,
                                                               backup=backup, backup_horizon=backup_horizon,
-                                                              backup_ramp=backup_ramp)
+                                                              backup_ramp=backup_ramp, hold=hold)

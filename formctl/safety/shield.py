@@ -10,13 +10,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from formctl._kernels import accumulate_smallest_margins
 from formctl.dynamics import clip_controls, unicycle_step
 from formctl.errors import ConfigError
-from formctl.pipeline import Gate, Guidance, Projection
+from formctl.pipeline import Gate, Guidance, Projection, take_guidance_state
 from formctl.safety.gate import reset_base
 from formctl.world import World
 
@@ -90,18 +91,32 @@ class ClearanceShieldGate:
         stalled under the guidance law alone, so the guidance's clearance is the clearance of a
         deadlock), only the margins to other formations' robots count, and the residual is also
         kept while they stay at least ``floor`` metres (None: re-armed formations are shielded
-        like the others). Obstacles stop counting for them because a formation the guidance
-        holds against an obstacle stays there: the shield cut the residuals that would have
-        taken it past (clutter), and the contact-steps of those episodes were most of the
-        residual's excess over the guidance alone.
+        like the others), where the guidance holds it against an obstacle (see ``hold``).
+        Obstacles stop counting for them because a formation the guidance holds against an
+        obstacle stays there: the shield cut the residuals that would have taken it past
+        (clutter), and the contact-steps of those episodes were most of the residual's excess
+        over the guidance alone.
     backup : Guidance or None
-        A stateless guidance law (its ``command`` takes ``None`` for its state) for the second
-        prediction; None: the held prediction only.
+        The guidance law for the second prediction; None: the held prediction only. A stateless
+        law (class attribute ``stateless = True``) is run from ``None``; any other from the
+        state `formctl.pipeline.Pipeline.control` hands over (`takes_guidance_state`), sliced per
+        environment by `formctl.pipeline.take_guidance_state`, so its ``command`` must return a
+        new state and leave the given one as it is (``pure_command = True``, as
+        `formctl.guidance.VirtualStructureGuidance` declares).
     backup_horizon : float
         Length of the backup law's part of the second prediction, seconds (2 s left contacts
         near walls that 4 s removes, ablation (o)).
     backup_ramp : float
         Clearance of the backup's prediction beyond which it never cuts, metres.
+    hold : float or None
+        The re-armed rule of ``floor`` applies only while the guidance's own prediction holds
+        the formation within this obstacle margin (metres; 0: closer than ``d_safe`` to an
+        obstacle's edge), the deadlock it was made for; a formation re-armed in the open (it
+        stalled among other formations, or a guidance law that waits, like the virtual
+        structure's yielding) is shielded like any other (None: the rule wherever it stalled).
+        With None a re-armed formation that had stalled 0.4 m clear of an obstacle was driven
+        into it (virtual structure, ring seed 190060: 80 contact-steps against the guidance's
+        0), ablation (q) in docs/rl.md.
     isolate : bool
         In an environment where the joint prediction cuts a formation, judge each formation's
         residual with the other formations under the guidance, keep those that leave every
@@ -122,6 +137,7 @@ class ClearanceShieldGate:
     backup: Guidance | None = None
     backup_horizon: float = 4.0
     backup_ramp: float = 0.1
+    hold: float | None = 0.0
     name: str = "clearance-shield"
 
     def __post_init__(self) -> None:
@@ -130,6 +146,8 @@ class ClearanceShieldGate:
             value = getattr(self, key)
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"gate.{key}: must be a finite {unit}, got {value}")
+        if self.hold is not None and not np.isfinite(self.hold):
+            raise ConfigError(f"gate.hold: must be a finite obstacle margin (m) or None, got {self.hold}")
         if self.floor is not None and not np.isfinite(self.floor):
             raise ConfigError(f"gate.floor: must be a finite distance (m) or None, got {self.floor}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
@@ -160,30 +178,47 @@ class ClearanceShieldGate:
         """
         return np.minimum(*self._held_margins(poses, controls, world))
 
-    def backup_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World) -> np.ndarray:
+    @property
+    def takes_guidance_state(self) -> bool:
+        """True for a backup law with state: `formctl.pipeline.Pipeline.control` then hands over the guidance's next state."""
+        return self.backup is not None and not getattr(self.backup, "stateless", False)
+
+    def backup_clearance(self, poses: np.ndarray, controls: np.ndarray, world: World,
+                         guidance_state: Any = None) -> np.ndarray:
         """Smallest margin of every robot along one step of ``controls`` and ``backup_horizon`` s of the backup, ``(B, N)`` m.
+
+        ``guidance_state`` is the backup law's state after this step's command (what
+        `formctl.pipeline.Guidance.command` returned), for a law with state; it is not changed.
 
         Raises
         ------
         ConfigError
-            Without a ``backup``.
+            Without a ``backup``, or without ``guidance_state`` for a backup law with state.
         """
         if self.backup is None:
             raise ConfigError("gate.backup: this shield has no backup law to predict with")
-        return np.minimum(*self._backup_margins(poses, controls, world))
+        return np.minimum(*self._backup_margins(poses, controls, world, guidance_state))
 
     def _held_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
         """Smallest margins to other formations' robots and to obstacles, held control, two ``(B, N)``."""
         u = clip_controls(controls, world.v_max, world.omega_max)
         return self._rollout(poses, world, self.substeps, self.horizon / self.substeps, lambda k, p: u)
 
-    def _backup_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
-        """The same along one step of ``controls`` (``world.dt``) and then the backup law in closed loop."""
+    def _backup_margins(self, poses: np.ndarray, controls: np.ndarray, world: World,
+                        state: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """The same along one step of ``controls`` (``world.dt``) and then the backup law in closed loop from ``state``."""
         u = clip_controls(controls, world.v_max, world.omega_max)
         backup = self.backup
+        if self.takes_guidance_state and state is None:
+            raise ConfigError(f"gate.backup: the {getattr(backup, 'name', 'backup')} law keeps state; "
+                              "pass the guidance state (Pipeline.control does)")
 
         def control(k: int, p: np.ndarray) -> np.ndarray:
-            return u if k == 0 else clip_controls(backup.command(p, world, None)[0], world.v_max, world.omega_max)
+            nonlocal state
+            if k == 0:
+                return u
+            out, state = backup.command(p, world, state)  # a law with state returns a new one: ours is not changed
+            return clip_controls(out, world.v_max, world.omega_max)
 
         return self._rollout(poses, world, 1 + max(1, round(self.backup_horizon / world.dt)), world.dt, control)
 
@@ -205,15 +240,17 @@ class ClearanceShieldGate:
                                         robots, obs)
         return robots, obs
 
-    def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
+    def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World,
+                           state: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """Held-control margins, then (with a backup) the backup prediction's, side by side: two ``(B, kN)``."""
         robots, obs = self._held_margins(poses, controls, world)
         if self.backup is None:
             return robots, obs
-        r, o = self._backup_margins(poses, controls, world)
+        r, o = self._backup_margins(poses, controls, world, state)
         return np.concatenate([robots, r], axis=-1), np.concatenate([obs, o], axis=-1)
 
-    def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray) -> np.ndarray:
+    def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray,
+                     guidance_state: Any = None) -> np.ndarray:
         """``lambda`` per robot, ``(B, N)``: the base gate's, 0 in formations the residual would bring closer to contact.
 
         Parameters
@@ -222,6 +259,9 @@ class ClearanceShieldGate:
         world : World
         u_guide, u_res : ndarray, shape (B, N, 2)
             The guidance law's controls and the residual before the gate (m/s, rad/s).
+        guidance_state : any
+            The guidance's state after this step's command, for a ``backup`` law with state
+            (`takes_guidance_state`); not changed.
         """
         lam = self.base.gate(poses, world)
         group = world.formations.group
@@ -241,15 +281,20 @@ class ClearanceShieldGate:
             return out
 
         def predict(envs: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-            """Per-formation clearance, and its robot-margin part where the re-armed rule needs it."""
-            robots, obs = self._predicted_margins(poses[envs], controls, world.take(envs))
-            return per_formation(np.minimum(robots, obs)), per_formation(robots) if rearmed.any() else None
+            """Per-formation clearance, and its robot- and obstacle-margin parts (stacked) where the re-armed rule needs them."""
+            state = None if guidance_state is None else take_guidance_state(guidance_state, envs, b)
+            robots, obs = self._predicted_margins(poses[envs], controls, world.take(envs), state)
+            parts = np.stack([per_formation(robots), per_formation(obs)]) if rearmed.any() else None
+            return per_formation(np.minimum(robots, obs)), parts
 
         # both predictions in one batch of 2B environments: half the per-call overhead
         every = np.arange(b)
         clear, robots = predict(np.concatenate([every, every]), np.concatenate([u_guide, proposal]))
         alone = clear[:b]
-        alone_robots = None if robots is None else robots[:b]
+        alone_robots = None if robots is None else robots[0, :b]
+        # Obstacles stop counting for a re-armed formation only where the guidance's own prediction
+        # holds it against one (within `hold` of its margin): elsewhere it stalled in the open
+        held = None if robots is None or self.hold is None else robots[1, :b] < self.hold
 
         def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray | None,
                      lenient: np.ndarray | None = None) -> np.ndarray:
@@ -258,11 +303,11 @@ class ClearanceShieldGate:
             if lenient.any():
                 # The guidance stalled there by itself: against an obstacle that is a local minimum of
                 # its field, which it does not leave, so obstacles stop counting (docs/rl.md).
-                keep |= np.tile(lenient, k) & ((robots >= np.minimum(alone_robots[envs], ramps))
-                                               | (robots >= self.floor))
+                eased = np.tile(lenient, k) & (True if held is None else held[envs])
+                keep |= eased & ((robots[0] >= np.minimum(alone_robots[envs], ramps)) | (robots[0] >= self.floor))
             return keep.reshape(len(envs), k, m).all(1)  # every prediction must pass
 
-        keep = no_worse(every, clear[b:], None if robots is None else robots[b:])
+        keep = no_worse(every, clear[b:], None if robots is None else robots[:, b:])
         moved = np.zeros((b, m))  # formations whose residual is on: a cut changes only these
         np.maximum.at(moved, (slice(None), group), np.where(np.abs(u_res).max(-1) > 0, lam, 0.0))
         on = moved > 0
