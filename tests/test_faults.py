@@ -5,6 +5,7 @@ Each test reproduces one fault of docs/reliability.md and checks what formctl do
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -334,7 +335,11 @@ def test_sigint_real_signal_early_is_quiet(tmp_path, delay):
     """A real Ctrl-C early in start-up: exit 130 with at most one line, never a traceback.
 
     A signal that lands before the interpreter runs any Python code kills the process by
-    SIGINT (return code -2 here; a shell reports that as 130 too) without a word.
+    SIGINT (return code -2 here; a shell reports that as 130 too) without a word. One that
+    lands while the interpreter itself is still importing ``site`` (the virtual environment's
+    ``.pth`` files, before any formctl code) ends in CPython's own "Fatal Python error:
+    init_import_site" report, which no program can prevent: that case is recognised, not
+    asserted on (seen once locally at 0.1 s).
     """
     # a run long enough to be still going at the latest delay, however fast the machine
     proc = subprocess.Popen([*PY, "run", "random", "--episodes", "40", "--filter", "central", "--projection",
@@ -343,6 +348,10 @@ def test_sigint_real_signal_early_is_quiet(tmp_path, delay):
     time.sleep(delay)  # inside the imports of numpy, numba, scipy, ... (or, at the latest, the first batch)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
+    if err.startswith("Fatal Python error: init_import_site"):
+        # the interpreter's start-up: no frame of formctl's own modules
+        assert proc.returncode != 0 and not re.search(r"formctl/[a-z_/]+\.py", err), err
+        return
     assert proc.returncode in (130, -signal.SIGINT) and "Traceback" not in err and len(err.splitlines()) <= 1, err
 
 
