@@ -317,12 +317,11 @@ class FamilyTable:
                 base, cell = (x.stats() for x in pair)
                 b, o = base["success"].mean, cell["success"].mean
                 tests["success"].append((label, o >= b - success_tolerance - 1e-12 and (b < 1.0 or o == 1.0)))
-                t = self.paired(r, c.key)
-                if t is not None and t.n:
+                t = paired_time_to_goal(*pair)
+                if t.n:
                     tests["faster"].append((label, t.other < t.baseline))
                 tests["contacts (mean)"].append((label, cell["collisions"].mean <= base["collisions"].mean))
-                d = self.paired_collisions(r, c.key)
-                tests["contacts (paired)"].append((label, d is not None and not (d.lo > 0)))
+                tests["contacts (paired)"].append((label, not (paired_difference(*pair).lo > 0)))
                 if self.with_violations:
                     clean = all(e.get("collisions", 0) == 0 and e.get("safety_violations", 0) == 0
                                 for e in pair[1].episodes)
