@@ -342,9 +342,13 @@ def kabsch_contiguous(
     return angle, np.stack([cx, cy], axis=-1), np.stack([sx, sy], axis=-1)
 
 
+_NO_COUNT = np.zeros((0, 0), dtype=np.int64)
+
+
 @njit(cache=True)
-def _min_margins(x, y, group, others, obs, d_min, d_safe, robots, obstacles):  # pragma: no cover - compiled
+def _min_margins(x, y, group, others, obs, d_min, d_safe, robots, obstacles, contacts, touch):  # pragma: no cover - compiled
     nb, n = x.shape
+    count = contacts.shape[0] > 0
     nl = obs.shape[1]
     for b in range(nb):
         for i in range(n):
@@ -362,6 +366,8 @@ def _min_margins(x, y, group, others, obs, d_min, d_safe, robots, obstacles):  #
                 r = np.sqrt(m2) - d_min
                 if r < robots[b, i] or r != r:
                     robots[b, i] = r
+                if count and r < 0.0:
+                    contacts[b, i] += 1
             o = np.inf
             for m in range(nl):
                 ex = x[b, i] - obs[b, m, 0]
@@ -373,11 +379,13 @@ def _min_margins(x, y, group, others, obs, d_min, d_safe, robots, obstacles):  #
                         break
             if o < obstacles[b, i] or o != o:
                 obstacles[b, i] = o
+            if count and o < touch:
+                contacts[b, i] += 1
 
 
 def accumulate_smallest_margins(
     x: np.ndarray, y: np.ndarray, group: np.ndarray, obstacles: np.ndarray, d_min: float, d_safe: float,
-    robots_min: np.ndarray, obstacles_min: np.ndarray,
+    robots_min: np.ndarray, obstacles_min: np.ndarray, contacts: np.ndarray | None = None, touch: float = 0.0,
 ) -> None:
     """Lower ``robots_min`` and ``obstacles_min`` ``(B, N)`` in place to every robot's margins at positions ``x``, ``y``.
 
@@ -386,12 +394,21 @@ def accumulate_smallest_margins(
     ``min_l ||p_i - o_l|| - r_l - d_safe`` (``inf`` with none), metres. The arithmetic is the
     numpy formula's, in its order, so the result is bit for bit the same; a NaN propagates as
     through ``np.minimum``. ``robots_min`` and ``obstacles_min`` must be C-contiguous float64.
+
+    With ``contacts`` (C-contiguous int64 ``(B, N)``), also add to every robot's count one for
+    touching another formation's robot (margin below 0) and one for touching an obstacle
+    (obstacle margin below ``touch``, m: ``robot_radius - d_safe`` is an obstacle's edge within
+    the robot's radius): summed over the predicted steps, the contact-steps a prediction makes.
     """
     if not (robots_min.flags.c_contiguous and obstacles_min.flags.c_contiguous
             and robots_min.dtype == np.float64 and obstacles_min.dtype == np.float64):
         raise ValueError("robots_min and obstacles_min must be C-contiguous float64 arrays")
+    if contacts is not None and not (contacts.flags.c_contiguous and contacts.dtype == np.int64
+                                     and contacts.shape == robots_min.shape):
+        raise ValueError(f"contacts must be a C-contiguous int64 array of shape {robots_min.shape}")
     group = np.ascontiguousarray(group, dtype=np.int64)
     others = bool(group.size) and bool((group != group[0]).any())  # any pair of two formations
     _min_margins(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
                  group, others, np.ascontiguousarray(obstacles, dtype=np.float64),
-                 float(d_min), float(d_safe), robots_min, obstacles_min)
+                 float(d_min), float(d_safe), robots_min, obstacles_min,
+                 _NO_COUNT if contacts is None else contacts, float(touch))

@@ -582,7 +582,8 @@ def test_pipeline_hands_the_shield_the_controls():
                                           (dict(substeps=0), "substeps"), (dict(substeps=2.0), "substeps"),
                                           (dict(floor=np.nan), "floor"), (dict(isolate=1), "isolate"), (dict(hold=np.inf), "hold"),
                                           (dict(backup="paper"), "backup"), (dict(backup_horizon=0.0), "backup_horizon"),
-                                          (dict(backup_ramp=-0.1), "backup_ramp")])
+                                          (dict(backup_ramp=-0.1), "backup_ramp"),
+                                          (dict(fewer_contacts=1), "fewer_contacts"), (dict(full_weight="yes"), "full_weight")])
 def test_bad_shield_parameters_are_refused(kwargs, field):
     with pytest.raises(ConfigError, match=f"gate.{field}"):
         ClearanceShieldGate(ConstantGate(1.0), **kwargs)
@@ -741,13 +742,21 @@ def test_compiled_margins_equal_the_numpy_formula_bit_for_bit(seed, batch, n, n_
     obstacles = np.concatenate([rng.uniform(-5, 5, (batch, n_obs, 2)), rng.uniform(0.1, 1.0, (batch, n_obs, 1))], -1)
     robots, obs = np.full((batch, n), np.inf), np.full((batch, n), np.inf)
     ref_r, ref_o = robots.copy(), obs.copy()
+    counted_r, counted_o = robots.copy(), obs.copy()
+    contacts, ref_contacts = np.zeros((batch, n), dtype=np.int64), np.zeros((batch, n), dtype=np.int64)
     for _ in range(steps):  # a running minimum over predicted steps, as in the shield's rollout
         poses = rng.uniform(-5, 5, (batch, n, 3))
         accumulate_smallest_margins(poses[..., 0], poses[..., 1], group, obstacles, 0.3, 0.25, robots, obs)
+        accumulate_smallest_margins(poses[..., 0], poses[..., 1], group, obstacles, 0.3, 0.25, counted_r, counted_o,
+                                    contacts, -0.1)
         r, o = _margins_reference(poses, group, obstacles, 0.3, 0.25)
         ref_r, ref_o = np.minimum(ref_r, r), np.minimum(ref_o, o)
+        ref_contacts += (r < 0) + (o < -0.1)  # a touching robot, a touched obstacle: one contact-step each
         np.testing.assert_array_equal(robots, ref_r)
         np.testing.assert_array_equal(obs, ref_o)
+        np.testing.assert_array_equal(counted_r, ref_r)  # counting does not change the margins
+        np.testing.assert_array_equal(counted_o, ref_o)
+        np.testing.assert_array_equal(contacts, ref_contacts)
     poses[0, 0, 0] = np.nan  # a NaN pose propagates as through np.minimum
     accumulate_smallest_margins(poses[..., 0], poses[..., 1], group, obstacles, 0.3, 0.25, robots, obs)
     r, o = _margins_reference(poses, group, obstacles, 0.3, 0.25)
@@ -755,3 +764,80 @@ def test_compiled_margins_equal_the_numpy_formula_bit_for_bit(seed, batch, n, n_
     np.testing.assert_array_equal(obs, np.minimum(ref_o, o))
     with pytest.raises(ValueError, match="C-contiguous float64"):
         accumulate_smallest_margins(poses[..., 0], poses[..., 1], group, obstacles, 0.3, 0.25, robots.astype(np.float32), obs)
+    with pytest.raises(ValueError, match="contacts must be a C-contiguous int64"):
+        accumulate_smallest_margins(poses[..., 0], poses[..., 1], group, obstacles, 0.3, 0.25, robots, obs,
+                                    contacts.astype(np.int32))
+
+
+def _contact_steps(margin_after_first: float, v_backup: float, dt: float, steps: int, touch: float) -> int:
+    """Closed form: steps of a straight-line backup prediction whose obstacle margin is below ``touch``."""
+    return sum(margin_after_first - v_backup * dt * k < touch for k in range(steps + 1))
+
+
+@given(st.floats(0.0, 1.3), st.floats(0.05, 0.95), st.floats(-0.5, -0.01))
+def test_shield_offers_a_faded_braking_residual_at_full_weight_where_the_guidance_will_touch(gap, faded, brake):
+    # Robot 0 drives at an obstacle at 0.3 m/s and the guidance (the backup) keeps doing so for
+    # 4 s (1.26 m: never past the obstacle's centre); the base gate fades the braking residual
+    # to `faded`. Offered at full weight, it is taken exactly where its one step predicts fewer
+    # contact-steps (edge within robot_radius) than the faded step; a residual towards the
+    # obstacle is never raised.
+    world, poses = _lone_robot_at_obstacle(gap)
+    group = world.formations.group
+    v_g = 0.3
+    u_g, u_res = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
+    u_g[0, 0, 0], u_res[0, 0, 0] = v_g, brake
+    touch, steps = world.robot_radius - world.d_safe, round(4.0 / world.dt)
+    for v in (v_g, v_g + brake, v_g + faded * brake):  # no margin on a boundary of the count
+        assume(all(abs(gap - v * world.dt - v_g * world.dt * k - touch) > 1e-6 for k in range(steps + 1)))
+    alone, full, lowered = (_contact_steps(gap - v * world.dt, v_g, world.dt, steps, touch)
+                            for v in (v_g, v_g + brake, v_g + faded * brake))
+
+    class Faded:
+        def gate(self, poses, world):
+            return np.full(poses.shape[:2], faded)
+
+    shield = ClearanceShieldGate(Faded(), backup=_Hold(u_g))
+    lam = shield.gate_actions(poses, world, u_g, u_res)
+    np.testing.assert_array_equal(lam[0, group == 0], 1.0 if alone > 0 and full < lowered else faded)
+    assert np.all(lam[0, group != 0] == faded)  # no residual there: nothing to raise or cut
+    off = ClearanceShieldGate(Faded(), backup=_Hold(u_g), full_weight=False).gate_actions(poses, world, u_g, u_res)
+    assert np.all(off == faded)
+    assert np.all(ClearanceShieldGate(Faded()).gate_actions(poses, world, u_g, u_res) == faded)  # no backup: off
+    toward = shield.gate_actions(poses, world, u_g, -u_res)
+    assert toward[0, 0] in (0.0, faded)
+
+
+class _BacksOffWhenDeep:
+    """A stateless backup law that stands still, and reverses at 1 m/s once a robot is more than 0.05 m deeper than touching."""
+
+    stateless = True
+    name = "backs-off-when-deep"
+
+    def reset(self, world, poses):
+        return None
+
+    def command(self, poses, world, state):
+        obs, _ = ProximityFadeGate.margins(poses, world)
+        out = np.zeros(poses.shape[:2] + (2,))
+        out[..., 0] = np.where(obs.min(-1) < world.robot_radius - world.d_safe - 0.05, -1.0, 0.0)
+        return out, None
+
+
+@pytest.mark.parametrize("push,fewer", [(0.2, True), (0.05, False), (-0.2, True)])
+def test_shield_keeps_a_residual_that_touches_deeper_but_for_fewer_steps_where_the_guidance_touches(push, fewer):
+    # Robot 0 touches an obstacle 0.02 m deeper than contact (its edge within robot_radius) and
+    # the guidance stands still there: 21 predicted contact-steps. A push of 0.2 m/s for one step
+    # takes it 0.04 m deeper, where the backup law backs off: one contact-step, although its
+    # smallest margin is lower, so only the contact-step rule keeps it. A push of 0.05 m/s is
+    # deeper and as long: cut either way. Backing off (-0.2) is kept by either rule.
+    world, poses = _lone_robot_at_obstacle(WORLD.robot_radius - WORLD.d_safe - 0.02)
+    group = world.formations.group
+    u_g, u_res = np.zeros((1, world.n_robots, 2)), np.zeros((1, world.n_robots, 2))
+    u_res[0, 0, 0] = push
+    backup = _BacksOffWhenDeep()
+    kept = ClearanceShieldGate(ConstantGate(1.0), backup=backup).gate_actions(poses, world, u_g, u_res)
+    plain = ClearanceShieldGate(ConstantGate(1.0), backup=backup, fewer_contacts=False).gate_actions(
+        poses, world, u_g, u_res)
+    assert np.all(kept[0, group == 0] == (1.0 if fewer else 0.0))
+    assert np.all(plain[0, group == 0] == (1.0 if push < 0 else 0.0))
+    assert np.all(kept[0, group != 0] == 1.0) and np.all(plain[0, group != 0] == 1.0)

@@ -249,7 +249,8 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
                    settle: float = 0.0, rearm: bool = True, proximity: float | None = None, lookahead: float = 1.0,
                    shield: float | None = 1.0, ramp: float = 1.0, floor: float | None = 0.25,
                    projection: Projection | None = None, backup: Guidance | None = None,
-                   backup_horizon: float = 4.0, backup_ramp: float = 0.1, hold: float | None = 0.0) -> Gate:
+                   backup_horizon: float = 4.0, backup_ramp: float = 0.1, hold: float | None = 0.0,
+                   fewer_contacts: bool = True, full_weight: bool = True) -> Gate:
     """The safeguard of ``--gate no-regret``: the clearance shield over the re-arming progress monitor over ``base``.
 
     The defaults leave the last metres to the residual: handing them to the guidance law (a goal
@@ -292,6 +293,10 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
     hold : float or None
         `ClearanceShieldGate` ``hold``: the obstacle margin (m) within which the guidance must hold
         a re-armed formation for the re-armed rule to apply (None: wherever it stalled).
+    fewer_contacts, full_weight : bool
+        `ClearanceShieldGate` contact-step rules, where the guidance alone is predicted to touch:
+        keep a residual predicted to make fewer contact-steps, and offer a faded residual at
+        full weight.
     """
     inner: Gate = base if proximity is None else ProximityFadeGate(base, proximity, lookahead)
     if fade is not None:
@@ -299,4 +304,5 @@ def no_regret_gate(base: Gate, *, fade: float | None = None, window: int = 50, m
     monitor = ProgressMonitorGate(inner, window, min_progress, settle, rearm=rearm)
     return monitor if shield is None else ClearanceShieldGate(monitor, shield, ramp, projection=projection, floor=floor,
                                                               backup=backup, backup_horizon=backup_horizon,
-                                                              backup_ramp=backup_ramp, hold=hold)
+                                                              backup_ramp=backup_ramp, hold=hold,
+                                                              fewer_contacts=fewer_contacts, full_weight=full_weight)

@@ -43,6 +43,19 @@ class ClearanceShieldGate:
     alone has stalled too (see ``floor``), only the margins to other formations' robots count,
     and a clearance of at least ``floor`` is enough.
 
+    Where the guidance alone is predicted to touch (its backup prediction has contact-steps: a
+    robot within ``d_min`` of another formation's robot, or an obstacle's edge within
+    ``robot_radius``), the smallest margin is the wrong measure: a residual that ends a contact
+    sooner but a centimetre deeper is cut, one that prolongs it at the same depth is kept. There
+    a formation's residual is also kept where it is predicted to make fewer contact-steps than
+    the guidance alone (``fewer_contacts``), and a formation whose base gate faded the residual
+    (``lambda < 1``, the min rule's fade near obstacles) is offered it at full weight, taken where
+    that predicts fewer contact-steps than the faded one (``full_weight``). The paper's gate
+    fades the residual near obstacles so that it does not cause contacts; where the guidance is
+    about to make one anyway, that reason is gone, and on rings (the guidance alone grazes the
+    central obstacles in 92 of 100 episodes) this turned the residual from no worse into fewer
+    contacts (ablation (r) in docs/rl.md).
+
     The selection that is applied is the one that was checked: a formation's residual can move
     the others (their guidance reacts to it), so after the first decision the kept residuals
     are predicted together, with the cut formations under the guidance, and every formation,
@@ -117,6 +130,14 @@ class ClearanceShieldGate:
         With None a re-armed formation that had stalled 0.4 m clear of an obstacle was driven
         into it (virtual structure, ring seed 190060: 80 contact-steps against the guidance's
         0), ablation (q) in docs/rl.md.
+    fewer_contacts : bool
+        Where the guidance alone's backup prediction has contact-steps, also keep a formation's
+        residual that is predicted to make fewer of them (without a ``backup``: off).
+    full_weight : bool
+        Where the guidance alone's backup prediction has contact-steps, offer a formation whose
+        ``lambda`` the base gate lowered the residual at ``lambda = 1``, and take it where its
+        backup prediction makes fewer contact-steps than the lowered one; it is then judged like
+        any proposal (without a ``backup``: off).
     isolate : bool
         In an environment where the joint prediction cuts a formation, judge each formation's
         residual with the other formations under the guidance, keep those that leave every
@@ -138,6 +159,8 @@ class ClearanceShieldGate:
     backup_horizon: float = 4.0
     backup_ramp: float = 0.1
     hold: float | None = 0.0
+    fewer_contacts: bool = True
+    full_weight: bool = True
     name: str = "clearance-shield"
 
     def __post_init__(self) -> None:
@@ -152,8 +175,9 @@ class ClearanceShieldGate:
             raise ConfigError(f"gate.floor: must be a finite distance (m) or None, got {self.floor}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
             raise ConfigError(f"gate.substeps: must be a positive number of steps, got {self.substeps!r}")
-        if not isinstance(self.isolate, (bool, np.bool_)):
-            raise ConfigError(f"gate.isolate: must be true or false, got {self.isolate!r}")
+        for key in ("isolate", "fewer_contacts", "full_weight"):
+            if not isinstance(getattr(self, key), (bool, np.bool_)):
+                raise ConfigError(f"gate.{key}: must be true or false, got {getattr(self, key)!r}")
         if self.backup is not None and not callable(getattr(self.backup, "command", None)):
             raise ConfigError(f"gate.backup: must be a guidance law (with a command method) or None, got {self.backup!r}")
 
@@ -197,15 +221,15 @@ class ClearanceShieldGate:
         """
         if self.backup is None:
             raise ConfigError("gate.backup: this shield has no backup law to predict with")
-        return np.minimum(*self._backup_margins(poses, controls, world, guidance_state))
+        return np.minimum(*self._backup_margins(poses, controls, world, guidance_state)[:2])
 
-    def _held_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
+    def _held_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, ...]:
         """Smallest margins to other formations' robots and to obstacles, held control, two ``(B, N)``."""
         u = clip_controls(controls, world.v_max, world.omega_max)
         return self._rollout(poses, world, self.substeps, self.horizon / self.substeps, lambda k, p: u)
 
     def _backup_margins(self, poses: np.ndarray, controls: np.ndarray, world: World,
-                        state: Any = None) -> tuple[np.ndarray, np.ndarray]:
+                        state: Any = None) -> tuple[np.ndarray, ...]:
         """The same along one step of ``controls`` (``world.dt``) and then the backup law in closed loop from ``state``."""
         u = clip_controls(controls, world.v_max, world.omega_max)
         backup = self.backup
@@ -220,10 +244,11 @@ class ClearanceShieldGate:
             out, state = backup.command(p, world, state)  # a law with state returns a new one: ours is not changed
             return clip_controls(out, world.v_max, world.omega_max)
 
-        return self._rollout(poses, world, 1 + max(1, round(self.backup_horizon / world.dt)), world.dt, control)
+        return self._rollout(poses, world, 1 + max(1, round(self.backup_horizon / world.dt)), world.dt, control,
+                             self.fewer_contacts or self.full_weight)
 
     def _rollout(self, poses: np.ndarray, world: World, steps: int, h: float,
-                 control: Callable[[int, np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+                 control: Callable[[int, np.ndarray], np.ndarray], count: bool = False) -> tuple[np.ndarray, ...]:
         """Smallest margins to other formations' robots and to obstacles along ``steps`` steps of ``h`` s, two ``(B, N)``.
 
         Their minimum is the row minimum of `ProximityFadeGate.margins` at every predicted step.
@@ -231,23 +256,24 @@ class ClearanceShieldGate:
         group = world.formations.group
         robots = np.full(poses.shape[:2], np.inf)
         obs = np.full(poses.shape[:2], np.inf)
+        contacts = np.zeros(poses.shape[:2], dtype=np.int64) if count else None
         p = poses
         for k in range(steps):
             p = unicycle_step(p, control(k, p), h)
             if self.projection is not None:
                 p = self.projection.project(p, world)
             accumulate_smallest_margins(p[..., 0], p[..., 1], group, world.obstacles, world.d_min, world.d_safe,
-                                        robots, obs)
-        return robots, obs
+                                        robots, obs, contacts, world.robot_radius - world.d_safe)
+        return (robots, obs) if contacts is None else (robots, obs, contacts)
 
     def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World,
-                           state: Any = None) -> tuple[np.ndarray, np.ndarray]:
-        """Held-control margins, then (with a backup) the backup prediction's, side by side: two ``(B, kN)``."""
+                           state: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Held-control margins, then (with a backup) the backup prediction's, side by side: two ``(B, kN)``; the backup's contact-steps."""
         robots, obs = self._held_margins(poses, controls, world)
         if self.backup is None:
-            return robots, obs
-        r, o = self._backup_margins(poses, controls, world, state)
-        return np.concatenate([robots, r], axis=-1), np.concatenate([obs, o], axis=-1)
+            return robots, obs, None
+        r, o, *c = self._backup_margins(poses, controls, world, state)
+        return np.concatenate([robots, r], axis=-1), np.concatenate([obs, o], axis=-1), (c[0] if c else None)
 
     def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray,
                      guidance_state: Any = None) -> np.ndarray:
@@ -280,24 +306,49 @@ class ClearanceShieldGate:
             np.minimum.at(out, (slice(None), blocks), margins)
             return out
 
-        def predict(envs: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-            """Per-formation clearance, and its robot- and obstacle-margin parts (stacked) where the re-armed rule needs them."""
+        def predict(envs: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+            """Per-formation clearance, its robot- and obstacle-margin parts (stacked) where the re-armed rule needs them, contact-steps."""
             state = None if guidance_state is None else take_guidance_state(guidance_state, envs, b)
-            robots, obs = self._predicted_margins(poses[envs], controls, world.take(envs), state)
+            robots, obs, contacts = self._predicted_margins(poses[envs], controls, world.take(envs), state)
             parts = np.stack([per_formation(robots), per_formation(obs)]) if rearmed.any() else None
-            return per_formation(np.minimum(robots, obs)), parts
+            steps = None
+            if contacts is not None:
+                steps = np.zeros((len(envs), m), dtype=np.int64)
+                np.add.at(steps, (slice(None), group), contacts)
+            return per_formation(np.minimum(robots, obs)), parts, steps
 
         # both predictions in one batch of 2B environments: half the per-call overhead
         every = np.arange(b)
-        clear, robots = predict(np.concatenate([every, every]), np.concatenate([u_guide, proposal]))
+        clear, robots, steps = predict(np.concatenate([every, every]), np.concatenate([u_guide, proposal]))
         alone = clear[:b]
         alone_robots = None if robots is None else robots[0, :b]
+        alone_steps = None if steps is None else steps[:b]
         # Obstacles stop counting for a re-armed formation only where the guidance's own prediction
         # holds it against one (within `hold` of its margin): elsewhere it stalled in the open
         held = None if robots is None or self.hold is None else robots[1, :b] < self.hold
+        clear, robots, steps = clear[b:], None if robots is None else robots[:, b:], None if steps is None else steps[b:]
+        if self.full_weight and alone_steps is not None:
+            faded = np.zeros((b, m), dtype=bool)
+            np.logical_or.at(faded, (slice(None), group), (np.abs(u_res).max(-1) > 0) & (lam < 1))
+            need = faded & (alone_steps > 0)
+            envs = np.flatnonzero(need.any(-1))
+            if envs.size:
+                full = np.where(need[envs][:, group], 1.0, lam[envs])
+                better = need[envs] & (predict(envs, u_guide[envs] + full[..., None] * u_res[envs])[2] < steps[envs])
+                envs = envs[better.any(-1)]
+                if envs.size:
+                    lam = lam.copy()
+                    lam[envs] = np.where(better[better.any(-1)][:, group], 1.0, lam[envs])
+                    proposal = u_guide + lam[..., None] * u_res
+                    c2, r2, s2 = predict(envs, proposal[envs])
+                    clear, steps = clear.copy(), steps.copy()
+                    clear[envs], steps[envs] = c2, s2
+                    if robots is not None:
+                        robots = robots.copy()
+                        robots[:, envs] = r2
 
         def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray | None,
-                     lenient: np.ndarray | None = None) -> np.ndarray:
+                     lenient: np.ndarray | None = None, steps: np.ndarray | None = None) -> np.ndarray:
             keep = clear >= np.minimum(alone[envs], ramps)
             lenient = rearmed[envs] if lenient is None else lenient
             if lenient.any():
@@ -305,9 +356,12 @@ class ClearanceShieldGate:
                 # its field, which it does not leave, so obstacles stop counting (docs/rl.md).
                 eased = np.tile(lenient, k) & (True if held is None else held[envs])
                 keep |= eased & ((robots[0] >= np.minimum(alone_robots[envs], ramps)) | (robots[0] >= self.floor))
-            return keep.reshape(len(envs), k, m).all(1)  # every prediction must pass
+            keep = keep.reshape(len(envs), k, m).all(1)  # every prediction must pass
+            if self.fewer_contacts and steps is not None:
+                keep |= (alone_steps[envs] > 0) & (steps < alone_steps[envs])
+            return keep
 
-        keep = no_worse(every, clear[b:], None if robots is None else robots[:, b:])
+        keep = no_worse(every, clear, robots, steps=steps)
         moved = np.zeros((b, m))  # formations whose residual is on: a cut changes only these
         np.maximum.at(moved, (slice(None), group), np.where(np.abs(u_res).max(-1) > 0, lam, 0.0))
         on = moved > 0
@@ -332,9 +386,10 @@ class ClearanceShieldGate:
         for _ in range(m):
             if not envs.size:
                 break
-            clear, robots = predict(envs, np.where(chosen[envs][:, group][..., None], proposal[envs], u_guide[envs]))
+            clear, robots, steps = predict(envs, np.where(chosen[envs][:, group][..., None], proposal[envs], u_guide[envs]))
             sel = chosen[envs]
-            fail = ~no_worse(envs, clear, robots, rearmed[envs] | (~sel & (sel & rearmed[envs]).any(-1, keepdims=True)))
+            fail = ~no_worse(envs, clear, robots, rearmed[envs] | (~sel & (sel & rearmed[envs]).any(-1, keepdims=True)),
+                             steps)
             guilty = fail & sel
             bad = fail.any(-1)
             chosen[envs[bad]] &= ~np.where(guilty[bad].any(-1, keepdims=True), guilty[bad], True)
@@ -358,12 +413,12 @@ class ClearanceShieldGate:
         pair_env, pair_form = np.nonzero(on[envs])
         pe = envs[pair_env]
         alone_one = (group[None, :] == pair_form[:, None])[..., None]  # (pairs, N, 1): that formation's robots
-        clear, robots = predict(pe, np.where(alone_one, proposal[pe], u_guide[pe]))
-        harmless = no_worse(pe, clear, robots).all(-1)
+        clear, robots, steps = predict(pe, np.where(alone_one, proposal[pe], u_guide[pe]))
+        harmless = no_worse(pe, clear, robots, steps=steps).all(-1)
         chosen = keep & ~on  # formations without a residual: nothing to judge
         chosen[pe[harmless], pair_form[harmless]] = True
-        clear, robots = predict(envs, np.where(chosen[envs][:, group][..., None], proposal[envs], u_guide[envs]))
-        together = no_worse(envs, clear, robots).all(-1)
+        clear, robots, steps = predict(envs, np.where(chosen[envs][:, group][..., None], proposal[envs], u_guide[envs]))
+        together = no_worse(envs, clear, robots, steps=steps).all(-1)
         keep = keep.copy()
         keep[envs[together]] = chosen[envs[together]]
         return keep
