@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from formctl.builder import PipelineSpec, build_pipeline
 from formctl.dynamics import unicycle_step
 from formctl.generators import paper_scenario, random_scenario
-from formctl.guidance.paths import _segment_clear, follow_paths, inflated_radii, plan_paths
+from formctl.guidance.paths import _segment_clear, follow_paths, inflated_radii, plan_paths, replan_one
 from formctl.guidance.virtual_structure import VirtualStructureGuidance
 from formctl.kabsch import centroids, kabsch_align
 from formctl.pipeline import Guidance, Pipeline
@@ -76,6 +76,17 @@ def test_a_passage_too_narrow_for_the_full_inflation_is_threaded_not_driven_thro
     closed = replace(world, obstacles=np.column_stack([np.zeros(21), np.linspace(-10, 10, 21), np.full(21, 0.6)])[None])
     p = plan_paths(closed, start, margin=0.35)[0, 0]
     np.testing.assert_allclose(np.unique(p, axis=0), np.sort(np.stack([start[0, 0], closed.goals[0, 0]]), axis=0))
+    # A re-plan from the same places gives the same answers: the path through a gap (the full
+    # discs close it, so a narrower passage), the same path as the plan, and through the closed
+    # wall the straight segment instead of no path (a deadlocked formation that a disturbance
+    # pushed inside an inflated disc crashed the loop before)
+    for m in range(3):
+        again = replan_one(world, 0, m, start[0, m], 0.35)
+        np.testing.assert_allclose(again, paths[0, m, : len(again)])  # the plan is padded with the goal
+        assert (paths[0, m, len(again):] == again[-1]).all()
+    np.testing.assert_allclose(replan_one(closed, 0, 0, start[0, 0], 0.35), np.stack([start[0, 0], closed.goals[0, 0]]))
+    inside = closed.obstacles[0, 10, :2] + 0.1  # within an obstacle's own radius
+    np.testing.assert_allclose(replan_one(closed, 0, 0, inside, 0.35), np.stack([inside, closed.goals[0, 0]]))
 
 
 def test_follow_paths_straight_line():

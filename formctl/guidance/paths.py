@@ -214,9 +214,20 @@ def points_along(paths: np.ndarray, arclength: np.ndarray, s: np.ndarray) -> np.
 
 
 def replan_one(world: World, b: int, m: int, start: np.ndarray, margin: float, sides: int = 16) -> np.ndarray:
-    """Path ``(W, 2)`` of formation ``m`` of environment ``b`` from ``start`` to its goal (`plan_paths` for one)."""
+    """Path ``(W, 2)`` of formation ``m`` of environment ``b`` from ``start`` to its goal (`plan_paths` for one).
+
+    As in `plan_paths`, where no path goes around the inflated discs (``start`` inside one, say,
+    after a disturbance) narrower passages are tried, and then the straight line to the goal:
+    there is always a path.
+    """
     rho = world.formations.radius()[m]
     xmin, xmax, ymin, ymax = world.workspace
     pad = rho + 0.2
     box = np.array([xmin + pad, xmax - pad, ymin + pad, ymax - pad])
-    return _plan_one(start, world.goals[b, m], world.obstacles[b, :, :2], inflated_radii(world, margin)[b, m], box, sides)
+    edge, radii = world.obstacles[b, :, 2], inflated_radii(world, margin)[b, m]
+    for keep in SHRINK:  # the full discs exactly as given first
+        shrunk = radii if keep == 1.0 else edge + keep * (radii - edge)
+        path = _plan_one(start, world.goals[b, m], world.obstacles[b, :, :2], shrunk, box, sides)
+        if path is not None:
+            return path
+    return np.stack([np.asarray(start, dtype=float), world.goals[b, m]])
