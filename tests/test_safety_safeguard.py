@@ -751,7 +751,7 @@ def test_compiled_margins_equal_the_numpy_formula_bit_for_bit(seed, batch, n, n_
                                     contacts, -0.1)
         r, o = _margins_reference(poses, group, obstacles, 0.3, 0.25)
         ref_r, ref_o = np.minimum(ref_r, r), np.minimum(ref_o, o)
-        ref_contacts += (r < 0) + (o < -0.1)  # a touching robot, a touched obstacle: one contact-step each
+        ref_contacts += (r < 0).astype(np.int64) + (o < -0.1)  # a touching robot, a touched obstacle: one each
         np.testing.assert_array_equal(robots, ref_r)
         np.testing.assert_array_equal(obs, ref_o)
         np.testing.assert_array_equal(counted_r, ref_r)  # counting does not change the margins

@@ -328,24 +328,8 @@ class ClearanceShieldGate:
         held = None if robots is None or self.hold is None else robots[1, :b] < self.hold
         clear, robots, steps = clear[b:], None if robots is None else robots[:, b:], None if steps is None else steps[b:]
         if self.full_weight and alone_steps is not None:
-            faded = np.zeros((b, m), dtype=bool)
-            np.logical_or.at(faded, (slice(None), group), (np.abs(u_res).max(-1) > 0) & (lam < 1))
-            need = faded & (alone_steps > 0)
-            envs = np.flatnonzero(need.any(-1))
-            if envs.size:
-                full = np.where(need[envs][:, group], 1.0, lam[envs])
-                better = need[envs] & (predict(envs, u_guide[envs] + full[..., None] * u_res[envs])[2] < steps[envs])
-                envs = envs[better.any(-1)]
-                if envs.size:
-                    lam = lam.copy()
-                    lam[envs] = np.where(better[better.any(-1)][:, group], 1.0, lam[envs])
-                    proposal = u_guide + lam[..., None] * u_res
-                    c2, r2, s2 = predict(envs, proposal[envs])
-                    clear, steps = clear.copy(), steps.copy()
-                    clear[envs], steps[envs] = c2, s2
-                    if robots is not None:
-                        robots = robots.copy()
-                        robots[:, envs] = r2
+            lam, proposal, clear, robots, steps = self._offer_full_weight(
+                lam, u_guide, u_res, group, alone_steps, (clear, robots, steps), predict)
 
         def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray | None,
                      lenient: np.ndarray | None = None, steps: np.ndarray | None = None) -> np.ndarray:
@@ -369,6 +353,47 @@ class ClearanceShieldGate:
             keep = self._isolated(keep, on, proposal, u_guide, group, predict, no_worse)
         return np.where(self._verified(keep, on, rearmed, proposal, u_guide, group, predict, no_worse)[:, group],
                         lam, 0.0)
+
+    @staticmethod
+    def _offer_full_weight(lam: np.ndarray, u_guide: np.ndarray, u_res: np.ndarray, group: np.ndarray,
+                           alone_steps: np.ndarray, predicted: tuple[np.ndarray, np.ndarray | None, np.ndarray],
+                           predict: Callable[[np.ndarray, np.ndarray], tuple[Any, ...]]) -> tuple[Any, ...]:
+        """Raise a faded residual to ``lambda = 1`` where the guidance alone touches and full weight touches less.
+
+        ``predicted`` is the proposal's prediction (per-formation clearance, margin parts,
+        contact-steps); returns ``lambda``, the proposal and its prediction, updated where raised.
+        """
+        b, m = alone_steps.shape
+        clear, robots, steps = predicted
+        faded = np.zeros((b, m), dtype=bool)
+        np.logical_or.at(faded, (slice(None), group), (np.abs(u_res).max(-1) > 0) & (lam < 1))
+        need = faded & (alone_steps > 0)
+        envs = np.flatnonzero(need.any(-1))
+        if not envs.size:
+            return lam, u_guide + lam[..., None] * u_res, clear, robots, steps
+        full = np.where(need[envs][:, group], 1.0, lam[envs])
+        f_clear, f_robots, f_steps = predict(envs, u_guide[envs] + full[..., None] * u_res[envs])
+        better = need[envs] & (f_steps < steps[envs])
+        raised = better.any(-1)
+        lam = lam.copy()
+        lam[envs[raised]] = np.where(better[raised][:, group], 1.0, lam[envs[raised]])
+        proposal = u_guide + lam[..., None] * u_res
+        if not raised.any():
+            return lam, proposal, clear, robots, steps
+        clear, steps = clear.copy(), steps.copy()
+        robots = None if robots is None else robots.copy()
+        # where every offered formation was raised, the proposal is the one just predicted
+        whole = raised & (better == need[envs]).all(-1)
+        clear[envs[whole]], steps[envs[whole]] = f_clear[whole], f_steps[whole]
+        if robots is not None:
+            robots[:, envs[whole]] = f_robots[:, whole]
+        part = envs[raised & ~whole]
+        if part.size:
+            c, r, st = predict(part, proposal[part])
+            clear[part], steps[part] = c, st
+            if robots is not None:
+                robots[:, part] = r
+        return lam, proposal, clear, robots, steps
 
     @staticmethod
     def _verified(keep: np.ndarray, on: np.ndarray, rearmed: np.ndarray, proposal: np.ndarray, u_guide: np.ndarray,
