@@ -3,7 +3,9 @@
 `ClearanceShieldGate` predicts the guidance law alone and the gated residual (the control held
 for 1 s; with a stateless guidance law as the backup, also one step of it and then the backup
 in closed loop) and keeps a formation's residual only where no prediction is worse than the
-guidance's. It is the outer stage of `formctl.safety.safeguard.no_regret_gate`.
+guidance's: by the smallest margin, and where the guidance alone is predicted to touch, by the
+contact-steps of the backup prediction (where it may also raise a faded residual to full
+weight). It is the outer stage of `formctl.safety.safeguard.no_regret_gate`.
 """
 
 from __future__ import annotations
