@@ -26,16 +26,18 @@ from formctl.builder import PipelineSpec, build_pipeline
 from formctl.families import make_family
 from formctl.world import build_world
 
+#: The gates timed: a label, the ``--gate`` name and shield attributes to set. ``no-regret/margins``
+#: is ``no-regret`` without the contact-step rules: the shield judging smallest margins only.
+GATES = {"min-rule": ("min-rule", {}), "no-regret": ("no-regret", {}),
+         "no-regret/margins": ("no-regret", {"fewer_contacts": False, "full_weight": False})}
+
 
 def _run(gate: str, world, steps: int) -> np.ndarray:
-    """Per-step (gate, policy, step) wall times of one rollout, seconds, ``(steps, 3)``.
-
-    ``no-regret/margins`` is ``no-regret`` without the contact-step rules (``fewer_contacts``,
-    ``full_weight``): the shield judging smallest margins only.
-    """
-    pipe = build_pipeline(PipelineSpec(controller="residual-td3", gate=gate.split("/")[0]))
-    if gate.endswith("/margins"):
-        pipe.gate.fewer_contacts = pipe.gate.full_weight = False
+    """Per-step (gate, policy, step) wall times of one rollout under ``GATES[gate]``, seconds, ``(steps, 3)``."""
+    name, settings = GATES[gate]
+    pipe = build_pipeline(PipelineSpec(controller="residual-td3", gate=name))
+    for key, value in settings.items():
+        setattr(pipe.gate, key, value)
     state = pipe.reset(world, world.start)
     poses = world.start
     out = np.empty((steps, 3))
@@ -57,7 +59,7 @@ def main() -> None:
           f"{'margins only: step':>20s}{'ratio':>7s}")
     for family, batch in layouts:
         world = build_world([make_family(family, 1000 + i) for i in range(batch)])
-        times = {"min-rule": [], "no-regret": [], "no-regret/margins": []}
+        times = {gate: [] for gate in GATES}
         for _ in range(args.rounds):
             for gate in times:
                 times[gate].append(_run(gate, world, args.steps))

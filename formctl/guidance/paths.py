@@ -8,6 +8,8 @@ scipy's Dijkstra; `follow_paths` advances a carrot along it. Segment-obstacle te
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 from scipy.sparse.csgraph import shortest_path
 
@@ -97,6 +99,16 @@ def _plan_one(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: n
     return pts[order[::-1]]
 
 
+def _plan_or_straight(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, discs: Iterable[np.ndarray],
+                      box: np.ndarray, sides: int, cache: dict | None = None, clear_fn=None) -> np.ndarray:
+    """The first `_plan_one` path around ``discs`` (obstacle radii, tried in order), else the straight segment."""
+    for radii in discs:
+        path = _plan_one(start, goal, centres, radii, box, sides, cache, clear_fn)
+        if path is not None:
+            return path
+    return np.stack([start, goal])
+
+
 #: Fractions of the inflation (formation radius + d_safe + margin) kept around each obstacle when
 #: the planner finds no path with the full one: clutter can close every passage to a formation's
 #: bounding disc that its robots, tracking their slots, still pass (the filter certifies them).
@@ -138,14 +150,9 @@ def plan_paths(world: World, start: np.ndarray, margin: float = 0.35, sides: int
             pad = rho[m] + 0.2
             box = np.array([xmin + pad, xmax - pad, ymin + pad, ymax - pad])
             edge = world.obstacles[b, :, 2]
-            path = None
-            for keep in SHRINK:  # no way around the full disc: thread a narrower passage, then none
-                path = _plan_one(start[b, m], world.goals[b, m], world.obstacles[b, :, :2],
-                                 edge + keep * (radii[b, m] - edge), box, sides, cache,
-                                 _segment_clear if dense else segment_clear)
-                if path is not None:
-                    break
-            row.append(np.stack([start[b, m], world.goals[b, m]]) if path is None else path)
+            discs = (edge + keep * (radii[b, m] - edge) for keep in SHRINK)
+            row.append(_plan_or_straight(start[b, m], world.goals[b, m], world.obstacles[b, :, :2], discs, box, sides,
+                                         cache, _segment_clear if dense else segment_clear))
         paths.append(row)
     w = max(len(p) for row in paths for p in row)
     out = np.empty((world.batch, world.formations.n_formations, w, 2))
@@ -225,9 +232,5 @@ def replan_one(world: World, b: int, m: int, start: np.ndarray, margin: float, s
     pad = rho + 0.2
     box = np.array([xmin + pad, xmax - pad, ymin + pad, ymax - pad])
     edge, radii = world.obstacles[b, :, 2], inflated_radii(world, margin)[b, m]
-    for keep in SHRINK:  # the full discs exactly as given first
-        shrunk = radii if keep == 1.0 else edge + keep * (radii - edge)
-        path = _plan_one(start, world.goals[b, m], world.obstacles[b, :, :2], shrunk, box, sides)
-        if path is not None:
-            return path
-    return np.stack([np.asarray(start, dtype=float), world.goals[b, m]])
+    discs = (radii if keep == 1.0 else edge + keep * (radii - edge) for keep in SHRINK)  # the full discs exactly first
+    return _plan_or_straight(start, world.goals[b, m], world.obstacles[b, :, :2], discs, box, sides)

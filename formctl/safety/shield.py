@@ -223,16 +223,21 @@ class ClearanceShieldGate:
         """
         if self.backup is None:
             raise ConfigError("gate.backup: this shield has no backup law to predict with")
-        return np.minimum(*self._backup_margins(poses, controls, world, guidance_state)[:2])
+        robots, obs, _ = self._backup_margins(poses, controls, world, guidance_state)
+        return np.minimum(robots, obs)
 
-    def _held_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, ...]:
+    def _held_margins(self, poses: np.ndarray, controls: np.ndarray, world: World) -> tuple[np.ndarray, np.ndarray]:
         """Smallest margins to other formations' robots and to obstacles, held control, two ``(B, N)``."""
         u = clip_controls(controls, world.v_max, world.omega_max)
-        return self._rollout(poses, world, self.substeps, self.horizon / self.substeps, lambda k, p: u)
+        robots, obs, _ = self._rollout(poses, world, self.substeps, self.horizon / self.substeps, lambda k, p: u)
+        return robots, obs
 
     def _backup_margins(self, poses: np.ndarray, controls: np.ndarray, world: World,
-                        state: Any = None) -> tuple[np.ndarray, ...]:
-        """The same along one step of ``controls`` (``world.dt``) and then the backup law in closed loop from ``state``."""
+                        state: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The same along one step of ``controls`` (``world.dt``) and then the backup law in closed loop from ``state``.
+
+        The third array is every robot's contact-steps along it (None unless a contact-step rule is on).
+        """
         u = clip_controls(controls, world.v_max, world.omega_max)
         backup = self.backup
         if self.takes_guidance_state and state is None:
@@ -250,10 +255,12 @@ class ClearanceShieldGate:
                              self.fewer_contacts or self.full_weight)
 
     def _rollout(self, poses: np.ndarray, world: World, steps: int, h: float,
-                 control: Callable[[int, np.ndarray], np.ndarray], count: bool = False) -> tuple[np.ndarray, ...]:
+                 control: Callable[[int, np.ndarray], np.ndarray],
+                 count: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Smallest margins to other formations' robots and to obstacles along ``steps`` steps of ``h`` s, two ``(B, N)``.
 
         Their minimum is the row minimum of `ProximityFadeGate.margins` at every predicted step.
+        With ``count``, also every robot's contact-steps ``(B, N)`` (int; else None).
         """
         group = world.formations.group
         robots = np.full(poses.shape[:2], np.inf)
@@ -266,7 +273,7 @@ class ClearanceShieldGate:
                 p = self.projection.project(p, world)
             accumulate_smallest_margins(p[..., 0], p[..., 1], group, world.obstacles, world.d_min, world.d_safe,
                                         robots, obs, contacts, world.robot_radius - world.d_safe)
-        return (robots, obs) if contacts is None else (robots, obs, contacts)
+        return robots, obs, contacts
 
     def _predicted_margins(self, poses: np.ndarray, controls: np.ndarray, world: World,
                            state: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -274,8 +281,8 @@ class ClearanceShieldGate:
         robots, obs = self._held_margins(poses, controls, world)
         if self.backup is None:
             return robots, obs, None
-        r, o, *c = self._backup_margins(poses, controls, world, state)
-        return np.concatenate([robots, r], axis=-1), np.concatenate([obs, o], axis=-1), (c[0] if c else None)
+        r, o, contacts = self._backup_margins(poses, controls, world, state)
+        return np.concatenate([robots, r], axis=-1), np.concatenate([obs, o], axis=-1), contacts
 
     def gate_actions(self, poses: np.ndarray, world: World, u_guide: np.ndarray, u_res: np.ndarray,
                      guidance_state: Any = None) -> np.ndarray:
@@ -331,7 +338,7 @@ class ClearanceShieldGate:
         clear, robots, steps = clear[b:], None if robots is None else robots[:, b:], None if steps is None else steps[b:]
         if self.full_weight and alone_steps is not None:
             lam, proposal, clear, robots, steps = self._offer_full_weight(
-                lam, u_guide, u_res, group, alone_steps, (clear, robots, steps), predict)
+                lam, u_guide, u_res, group, alone_steps, (proposal, clear, robots, steps), predict)
 
         def no_worse(envs: np.ndarray, clear: np.ndarray, robots: np.ndarray | None,
                      lenient: np.ndarray | None = None, steps: np.ndarray | None = None) -> np.ndarray:
@@ -358,30 +365,30 @@ class ClearanceShieldGate:
 
     @staticmethod
     def _offer_full_weight(lam: np.ndarray, u_guide: np.ndarray, u_res: np.ndarray, group: np.ndarray,
-                           alone_steps: np.ndarray, predicted: tuple[np.ndarray, np.ndarray | None, np.ndarray],
-                           predict: Callable[[np.ndarray, np.ndarray], tuple[Any, ...]]) -> tuple[Any, ...]:
+                           alone_steps: np.ndarray, proposed: tuple[Any, ...], predict: Callable[..., tuple[Any, ...]],
+                           ) -> tuple[Any, ...]:
         """Raise a faded residual to ``lambda = 1`` where the guidance alone touches and full weight touches less.
 
-        ``predicted`` is the proposal's prediction (per-formation clearance, margin parts,
-        contact-steps); returns ``lambda``, the proposal and its prediction, updated where raised.
+        ``proposed`` is the proposal and its prediction (per-formation clearance, margin parts,
+        contact-steps); returns ``lambda`` and ``proposed``, updated where raised.
         """
         b, m = alone_steps.shape
-        clear, robots, steps = predicted
+        proposal, clear, robots, steps = proposed
         faded = np.zeros((b, m), dtype=bool)
         np.logical_or.at(faded, (slice(None), group), (np.abs(u_res).max(-1) > 0) & (lam < 1))
         need = faded & (alone_steps > 0)
         envs = np.flatnonzero(need.any(-1))
         if not envs.size:
-            return lam, u_guide + lam[..., None] * u_res, clear, robots, steps
+            return lam, proposal, clear, robots, steps
         full = np.where(need[envs][:, group], 1.0, lam[envs])
         f_clear, f_robots, f_steps = predict(envs, u_guide[envs] + full[..., None] * u_res[envs])
         better = need[envs] & (f_steps < steps[envs])
         raised = better.any(-1)
+        if not raised.any():
+            return lam, proposal, clear, robots, steps
         lam = lam.copy()
         lam[envs[raised]] = np.where(better[raised][:, group], 1.0, lam[envs[raised]])
         proposal = u_guide + lam[..., None] * u_res
-        if not raised.any():
-            return lam, proposal, clear, robots, steps
         clear, steps = clear.copy(), steps.copy()
         robots = None if robots is None else robots.copy()
         # where every offered formation was raised, the proposal is the one just predicted
@@ -399,7 +406,7 @@ class ClearanceShieldGate:
 
     @staticmethod
     def _verified(keep: np.ndarray, on: np.ndarray, rearmed: np.ndarray, proposal: np.ndarray, u_guide: np.ndarray,
-                  group: np.ndarray, predict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]],
+                  group: np.ndarray, predict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None, np.ndarray | None]],
                   no_worse: Callable[..., np.ndarray]) -> np.ndarray:
         """Cut residuals until the selection that is applied passes for every formation of its environment.
 
@@ -426,8 +433,8 @@ class ClearanceShieldGate:
 
     @staticmethod
     def _isolated(keep: np.ndarray, on: np.ndarray, proposal: np.ndarray, u_guide: np.ndarray, group: np.ndarray,
-                  predict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]],
-                  no_worse: Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]) -> np.ndarray:
+                  predict: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None, np.ndarray | None]],
+                  no_worse: Callable[..., np.ndarray]) -> np.ndarray:
         """Where the joint rule cut a formation, judge each residual with the other formations under the guidance.
 
         A formation whose residual alone leaves every formation no worse off is selected; the
